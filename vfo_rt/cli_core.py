@@ -1,0 +1,194 @@
+"""`vfo-rt plan` and `vfo-rt simulate`: the method offline, on a mission file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from vfo_rt.controller import LIMIT_NAMES, PROFILES, ControllerConfig, Limits
+from vfo_rt.mission_files import MissionFileError, read_mission_file, resolve_mission
+from vfo_rt.planner import VfoInputError
+from vfo_rt.route import Route, RouteError, RouteSettings, build_route
+from vfo_rt.simulation import simulate
+
+PAPER_MISSIONS = ("sima", "simb")
+
+
+def _pose(text: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected THETA,X,Y numbers, got {text!r}") from None
+    if len(parts) != 3 or not all(math.isfinite(p) for p in parts):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers THETA,X,Y, got {text!r}")
+    return parts[0], parts[1], parts[2]
+
+
+def add_method_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by every command that plans or drives a mission offline."""
+    g = p.add_argument_group("method")
+    g.add_argument("--kp", type=float, default=5.0, help="position gain kp, 1/s (default 5)")
+    g.add_argument("--eta", type=float, default=3.5, help="directing gain eta, 0<eta<kp (3.5)")
+    g.add_argument("--k1", type=float, default=10.0, help="orientation gain k1, 1/s (10)")
+    g.add_argument("--u2", type=float, default=0.4, help="cruise speed U2, m/s (0.4)")
+    g.add_argument("--eps", type=float, default=0.1,
+                   help="acceptance radius where a way-point's param2 is 0, m (0.1)")
+    g.add_argument("--start", type=_pose, default=None, metavar="THETA,X,Y",
+                   help="start pose (rad, m, m); default: the home row's position, heading 0")
+
+
+def add_drive_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("driving")
+    g.add_argument("--rate", type=float, default=100.0, help="control rate, Hz (100)")
+    g.add_argument("--profile", choices=PROFILES, default=None,
+                   help="speed profile: paper = eq. (45), decel = deceleration-limited last "
+                        "segment (default: paper for the built-in simA/simB, decel otherwise)")
+    g.add_argument("--a-dec", type=float, default=0.5, help="deceleration of 'decel', m/s^2")
+    g.add_argument("--yaw-tol", type=float, default=1e-3,
+                   help="final orientation error that completes the mission, rad (1e-3)")
+    g.add_argument("--wmax", type=float, default=0.0, help="yaw-rate limit, rad/s (0 = off)")
+    g.add_argument("--vmax", type=float, default=0.0, help="speed limit, m/s (0 = off)")
+    g.add_argument("--track-width", type=float, default=0.0, help="track width, m (0 = off)")
+    g.add_argument("--wheel-max", type=float, default=0.0, help="max wheel speed, m/s (0 = off)")
+    g.add_argument("--t-max", type=float, default=600.0, help="give up after this long, s")
+
+
+def load_route(args: argparse.Namespace) -> tuple[Route, tuple[float, float, float]]:
+    """Mission file -> planned route and start pose. Raises the file or route error."""
+    path = resolve_mission(args.mission)
+    items = read_mission_file(path)
+    start = args.start
+    if start is None:
+        home = items[0] if items else None
+        start = (0.0, home.x, home.y) if home is not None and not home.is_global else (0.0, 0.0, 0.0)
+    settings = RouteSettings(kp=args.kp, eta=args.eta, u2_mps=args.u2, eps_m=args.eps)
+    route = build_route(items, settings, start_xy=(start[1], start[2]))
+    if route.plan is None:
+        raise RouteError(None, 0, "the mission has no way-points")
+    return route, start
+
+
+def default_profile(mission: str) -> str:
+    return "paper" if Path(str(mission)).stem.lower() in PAPER_MISSIONS else "decel"
+
+
+def _fail(msg: str) -> int:
+    print(f"vfo-rt: {msg}", file=sys.stderr)
+    return 2
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    try:
+        route, _start = load_route(args)
+    except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
+        return _fail(str(exc))
+    p = route.plan
+    assert p is not None
+    rows = []
+    for i, (w, th, t_hat) in enumerate(zip(p.waypoints, p.theta_rad, p.t_hat_s, strict=True), 1):
+        rows.append({
+            "index": i, "seq": w.seq, "x_m": w.x_m, "y_m": w.y_m, "theta_rad": th,
+            "planned": i < p.n, "direction": "forward" if w.sgn > 0 else "backward",
+            "eps_m": w.eps_m, "u2_mps": w.u2_mps, "t_hat_s": t_hat,
+        })  # fmt: skip
+    if args.json:
+        print(json.dumps({"waypoints": rows, "predicted_duration_s": p.predicted_duration_s,
+                          "kp": p.kp, "eta": p.eta}, indent=2))
+    else:
+        print(f"{'wp':>3} {'seq':>4} {'x_m':>9} {'y_m':>9} {'theta_rad':>10}  {'':8} "
+              f"{'dir':>8} {'T_hat_s':>8}")
+        for r in rows:
+            t_hat = "-" if r["t_hat_s"] is None else f"{r['t_hat_s']:.1f}"
+            kind = "planned" if r["planned"] else "given"
+            print(f"{r['index']:>3} {r['seq']:>4} {r['x_m']:>9.3f} {r['y_m']:>9.3f} "
+                  f"{r['theta_rad']:>10.3f}  {kind:8} {r['direction']:>8} {t_hat:>8}")
+        d = p.predicted_duration_s
+        print(f"predicted duration (sum of bounds (44), gamma=0): "
+              f"{'-' if d is None else f'{d:.1f} s'}")
+    if getattr(args, "plot", None):
+        from vfo_rt.plots import plot_plan
+
+        plot_plan(p, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    try:
+        route, start = load_route(args)
+        cfg = ControllerConfig(
+            k1=args.k1,
+            profile=args.profile or default_profile(args.mission),
+            a_dec_mps2=args.a_dec,
+            yaw_tol_rad=args.yaw_tol,
+            limits=Limits(args.wmax, args.vmax, args.track_width, args.wheel_max),
+        )
+    except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
+        return _fail(str(exc))
+    if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
+        return _fail(f"--rate must be in [1, 10000] Hz, got {args.rate}")
+    p = route.plan
+    assert p is not None
+    res = simulate(p, cfg, start_pose=start, rate_hz=args.rate, t_max_s=args.t_max,
+                   record=bool(getattr(args, "plot", None)))
+    out = {
+        "profile": cfg.profile,
+        "rate_hz": args.rate,
+        "waypoints": [{"index": i, "seq": seq, "passed_s": t} for i, seq, t in res.passed],
+        "complete": res.complete,
+        "mission_time_s": res.mission_time_s,
+        "end_time_s": res.end_time_s,
+        "final_pose": {"theta_rad": res.final_pose[0], "x_m": res.final_pose[1],
+                       "y_m": res.final_pose[2]},
+        "final_position_error_m": res.final_position_error_m,
+        "final_orientation_error_rad": res.final_orientation_error_rad,
+        "max_abs_u1_radps": res.max_abs_u1_radps,
+        "max_abs_u2_mps": res.max_abs_u2_mps,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"profile {cfg.profile}, {args.rate:g} Hz, limits "
+              f"{'off' if cfg.limits == Limits() else cfg.limits}")
+        print(f"{'wp':>3} {'seq':>4} {'passed_s':>9}")
+        for w in out["waypoints"]:
+            print(f"{w['index']:>3} {w['seq']:>4} {w['passed_s']:>9.2f}")
+        print(f"mission time (last way-point passed): {res.mission_time_s:.2f} s; "
+              f"final orientation reached at {res.end_time_s:.2f} s")
+        print(f"final pose: theta {res.final_pose[0]:.4f} rad, x {res.final_pose[1]:.4f} m, "
+              f"y {res.final_pose[2]:.4f} m")
+        print(f"final errors: position {res.final_position_error_m:.4f} m, orientation "
+              f"{res.final_orientation_error_rad:.2e} rad; max |u1| "
+              f"{res.max_abs_u1_radps:.2f} rad/s")
+        if not res.complete:
+            print(f"mission NOT complete within {args.t_max:g} s")
+    if getattr(args, "plot", None):
+        from vfo_rt.plots import plot_run
+
+        plot_run(p, res.trace, args.plot, limit_names=LIMIT_NAMES)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0 if res.complete else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="plan a mission's way-point orientations (S0-S7)",
+                       description="Plan the way-point orientations of a QGC WPL 110 mission "
+                                   "in a local NED frame (or a built-in: simA, simB).")
+    p.add_argument("mission", help="mission file, or simA / simB")
+    add_method_options(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--plot", metavar="PNG", help="also draw the plan (needs matplotlib)")
+    p.set_defaults(func=cmd_plan)
+
+    s = sub.add_parser("simulate", help="drive a mission offline (no MAVLink)",
+                       description="Closed loop of the discrete controller and an exact "
+                                   "unicycle, no MAVLink. Exit 0 when the mission completes.")
+    s.add_argument("mission", help="mission file, or simA / simB")
+    add_method_options(s)
+    add_drive_options(s)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--plot", metavar="PNG", help="draw path and time plots (needs matplotlib)")
+    s.set_defaults(func=cmd_simulate)

@@ -1,0 +1,312 @@
+"""The discrete-time VFO way-point follower: eqs. (20)-(31), switching (26), final stage.
+
+One `step()` per control period with the measured pose; the command is held until the next
+step (zero-order hold). Pure maths: no I/O, no clock; the caller passes the sample time.
+
+Conventions: pose (theta_rad, x_m, y_m) with theta as measured, wrapped to (-pi, pi]. The
+controller unwraps it internally so that theta and the auxiliary orientation theta_a evolve
+continuously, exactly as the continuous-time law does; the final orientation error is taken
+on the nearest branch, so the vehicle never makes a full turn in place at the end.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from vfo_rt.planner import Plan, VfoInputError, check_gains
+
+TWO_PI = 2.0 * math.pi
+PROFILE_PAPER = "paper"  # rho of (45)
+PROFILE_DECEL = "decel"  # u2 = min(U2, sqrt(2 a_dec ||e_N||)) cos(alpha) on the last segment
+PROFILES = (PROFILE_PAPER, PROFILE_DECEL)
+
+# Which limit scaled the last command (Status.limit).
+LIMIT_NONE, LIMIT_YAW_RATE, LIMIT_SPEED, LIMIT_WHEEL = 0, 1, 2, 3
+LIMIT_NAMES = ("none", "yaw_rate", "speed", "wheel")
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Actuator limits; 0 switches a limit off. All off reproduces the paper."""
+
+    omega_max_radps: float = 0.0
+    v_max_mps: float = 0.0
+    track_width_m: float = 0.0  # differential drive: wheel speeds are v +- omega * W / 2
+    wheel_speed_max_mps: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("omega_max_radps", "v_max_mps", "track_width_m", "wheel_speed_max_mps"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise VfoInputError(None, f"{name} must be >= 0 (0 = off)", f"{v}")
+
+    @property
+    def wheel_active(self) -> bool:
+        return self.track_width_m > 0.0 and self.wheel_speed_max_mps > 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    k1: float = 10.0  # orientation gain, 1/s
+    profile: str = PROFILE_PAPER
+    a_dec_mps2: float = 0.5  # deceleration of the decel profile
+    yaw_tol_rad: float = 1e-3  # final orientation error that completes the mission
+    limits: Limits = Limits()
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.k1) and self.k1 > 0.0):
+            raise VfoInputError(None, "k1 must be > 0", f"k1={self.k1}")
+        if self.profile not in PROFILES:
+            raise VfoInputError(None, f"profile must be one of {PROFILES}", self.profile)
+        if not (math.isfinite(self.a_dec_mps2) and self.a_dec_mps2 > 0.0):
+            raise VfoInputError(None, "a_dec must be > 0", f"{self.a_dec_mps2}")
+        if not (math.isfinite(self.yaw_tol_rad) and self.yaw_tol_rad > 0.0):
+            raise VfoInputError(None, "yaw tolerance must be > 0", f"{self.yaw_tol_rad}")
+
+
+class Status:
+    """What the last step saw and did. Updated in place each step (no allocation in the loop);
+    copy the fields you want to keep. alpha and the cross-track distance are computed on read."""
+
+    __slots__ = (
+        "t_s", "segment", "theta_a_rad", "e_norm_m", "u1_radps", "u2_mps", "limit",
+        "final_stage", "complete", "passed", "_c", "_s", "_h2", "_h3", "_x", "_y",
+        "_ax", "_ay", "_bx", "_by",
+    )  # fmt: skip
+
+    def __init__(self) -> None:
+        self.t_s = 0.0
+        self.segment = 1  # active segment i (1..N)
+        self.theta_a_rad = 0.0
+        self.e_norm_m = 0.0
+        self.u1_radps = 0.0
+        self.u2_mps = 0.0
+        self.limit = LIMIT_NONE
+        self.final_stage = False  # inside eps_N: turning to theta_tN
+        self.complete = False
+        # (way-point index i, mission seq, time since mission start in s), in order passed
+        self.passed: list[tuple[int, int, float]] = []
+        self._c = self._s = self._h2 = self._h3 = 0.0
+        self._x = self._y = self._ax = self._ay = self._bx = self._by = 0.0
+
+    @property
+    def alpha_rad(self) -> float:
+        """Angle from the heading g2(theta) to h_i (cos(alpha) scales u2)."""
+        c, s, h2, h3 = self._c, self._s, self._h2, self._h3
+        return math.atan2(c * h3 - s * h2, c * h2 + s * h3)
+
+    @property
+    def xtrack_m(self) -> float:
+        """Signed distance from the straight segment (way-point i-1 -> i), + to its right."""
+        dx, dy = self._bx - self._ax, self._by - self._ay
+        d = math.hypot(dx, dy)
+        if d == 0.0:
+            return 0.0
+        # NED: x north, y east, so "right of the direction of travel" is + for this cross product
+        return ((self._y - self._ay) * dx - (self._x - self._ax) * dy) / d
+
+
+class VfoController:
+    """Drives a unicycle through a Plan. Call step() at a fixed period."""
+
+    def __init__(self, plan: Plan, config: ControllerConfig | None = None, k1: float | None = None):
+        cfg = config or ControllerConfig()
+        check_gains(plan.kp, plan.eta, cfg.k1)
+        self.config = cfg
+        self.status = Status()
+        self._k1 = cfg.k1
+        self._lim = cfg.limits
+        self._decel = cfg.profile == PROFILE_DECEL
+        self._load_plan(plan)
+        self.reset()
+
+    # -- mission state -----------------------------------------------------------------------
+    def _load_plan(self, plan: Plan) -> None:
+        self.plan = plan
+        self._n = plan.n
+        # Per-segment tuples, index i-1: target, direction, eps, U2, cos/sin of theta_ti.
+        self._seg = [
+            (w.x_m, w.y_m, float(w.sgn), w.eps_m, w.u2_mps, math.cos(th), math.sin(th), w.seq)
+            for w, th in zip(plan.waypoints, plan.theta_rad, strict=True)
+        ]
+        self._theta_final = plan.theta_rad[-1]
+
+    def reset(self, segment: int = 1) -> None:
+        """Start (or restart) the mission at `segment`; the next step is time zero."""
+        if not 1 <= segment <= self._n:
+            raise VfoInputError(segment, f"segment must be in 1..{self._n}")
+        self.status = Status()
+        self.status.segment = segment
+        self._i = segment
+        self._t0: float | None = None
+        self._th_meas: float | None = None  # last measured (wrapped) yaw
+        self._th = 0.0  # unwrapped yaw
+        self._tha: float | None = None  # continuous theta_a
+        self._px = self._py = math.nan  # last position (for the pass-through test)
+        self._rho_n: float | None = None  # rho_N of (45), fixed when segment N starts
+        self._seg_start: tuple[float, float] | None = None
+
+    def replace_plan(self, plan: Plan, segment: int) -> None:
+        """Swap the plan while driving: continue toward `segment` of the new plan, keeping time."""
+        check_gains(plan.kp, plan.eta, self._k1)
+        passed = self.status.passed
+        t0, th_meas, th, tha = self._t0, self._th_meas, self._th, self._tha
+        self._load_plan(plan)
+        self.reset(segment)
+        self.status.passed = passed
+        self._t0, self._th_meas, self._th, self._tha = t0, th_meas, th, tha
+
+    def set_segment(self, segment: int) -> None:
+        """Jump to `segment` (MAV_CMD_DO_SET_MISSION_CURRENT) from wherever the vehicle is."""
+        if not 1 <= segment <= self._n:
+            raise VfoInputError(segment, f"segment must be in 1..{self._n}")
+        self._i = segment
+        self._rho_n = None
+        self._seg_start = None
+        st = self.status
+        st.segment, st.final_stage, st.complete = segment, False, False
+
+    # -- the control law ---------------------------------------------------------------------
+    def step(self, t_s: float, theta_rad: float, x_m: float, y_m: float) -> tuple[float, float]:
+        """One control period: measured pose in, held command (u1 rad/s, u2 m/s) out."""
+        st = self.status
+        if not (math.isfinite(theta_rad) and math.isfinite(x_m) and math.isfinite(y_m)):
+            # A bad sample is not a reason to move: stop until a good one arrives.
+            st.u1_radps = st.u2_mps = 0.0
+            return 0.0, 0.0
+        if self._t0 is None:
+            self._t0 = t_s
+        st.t_s = t_s
+        # Unwrap the measured yaw: successive samples differ by less than pi.
+        if self._th_meas is None:
+            th = theta_rad
+        else:
+            d = theta_rad - self._th_meas
+            if d > math.pi:
+                d -= TWO_PI
+            elif d < -math.pi:
+                d += TWO_PI
+            th = self._th + d
+        self._th_meas = theta_rad
+        self._th = th
+        if self._seg_start is None:
+            self._seg_start = (x_m, y_m)
+
+        if st.final_stage:
+            return self._final(theta_rad)
+
+        i = self._i
+        seg = self._seg
+        xt, yt, sgn, eps, u2c, gtx, gty, _seq = seg[i - 1]
+        ex = xt - x_m
+        ey = yt - y_m
+        ne = math.hypot(ex, ey)
+        # Switching (26). Also counts a way-point whose eps-disc was crossed between samples.
+        while ne <= eps or self._crossed(xt, yt, eps, ne, x_m, y_m):
+            st.passed.append((i, _seq, t_s - self._t0))
+            if i >= self._n:
+                st.final_stage = True
+                st.e_norm_m = ne
+                self._px, self._py = x_m, y_m
+                return self._final(theta_rad)
+            self._seg_start = (xt, yt)
+            i += 1
+            self._i = st.segment = i
+            xt, yt, sgn, eps, u2c, gtx, gty, _seq = seg[i - 1]
+            ex = xt - x_m
+            ey = yt - y_m
+            ne = math.hypot(ex, ey)
+        self._px, self._py = x_m, y_m
+
+        k = self.plan.eta * sgn * ne
+        kp = self.plan.kp
+        h2 = kp * ex - k * gtx  # (20)-(21)
+        h3 = kp * ey - k * gty
+        nh2 = h2 * h2 + h3 * h3
+        nh = math.sqrt(nh2)
+        a = math.atan2(sgn * h3, sgn * h2)  # (22), made continuous below
+        tha = self._tha
+        if tha is None:
+            tha = a + TWO_PI * round((th - a) / TWO_PI)
+        else:
+            tha = a + TWO_PI * round((tha - a) / TWO_PI)
+        self._tha = tha
+
+        c = math.cos(th)
+        s = math.sin(th)
+        gh = c * h2 + s * h3  # g2(theta)^T h = ||h|| cos(alpha)
+        if i < self._n:
+            u2 = u2c * gh / nh  # (34)
+        elif self._decel:
+            u2 = min(u2c, math.sqrt(2.0 * self.config.a_dec_mps2 * ne)) * gh / nh
+        else:
+            if self._rho_n is None:
+                self._rho_n = u2c / nh  # (45): rho_N = U2 / ||h_N(tau_(N-1))||
+            u2 = self._rho_n * gh
+        # (29)-(31): theta_a' from h' with q*' = g2(theta) u2 and e' = -q*'.
+        qdx = c * u2
+        qdy = s * u2
+        vd = k * (ex * qdx + ey * qdy) / (ne * ne)  # -eta sgn (e^T e'/||e||) with e' = -q*'
+        h2d = -kp * qdx + vd * gtx
+        h3d = -kp * qdy + vd * gty
+        thad = (h3d * h2 - h2d * h3) / nh2
+        u1 = self._k1 * (tha - th) + thad  # (28)
+
+        u1, u2 = self._limit(u1, u2)
+        st.theta_a_rad = tha
+        st.e_norm_m = ne
+        st._c, st._s, st._h2, st._h3, st._x, st._y = c, s, h2, h3, x_m, y_m
+        st._ax, st._ay = self._seg_start
+        st._bx, st._by = xt, yt
+        return u1, u2
+
+    def _crossed(self, xt: float, yt: float, eps: float, ne: float, x: float, y: float) -> bool:
+        """Did the straight move from the last sample to this one pass within eps of the target?"""
+        px, py = self._px, self._py
+        dx, dy = x - px, y - py
+        dd = dx * dx + dy * dy
+        # Cheap reject first; NaN (no previous sample) compares False.
+        if not dd > 0.0 or ne > eps + math.sqrt(dd):
+            return False
+        t = ((xt - px) * dx + (yt - py) * dy) / dd
+        if not 0.0 < t < 1.0:
+            return False
+        return math.hypot(px + t * dx - xt, py + t * dy - yt) <= eps
+
+    def _final(self, theta_meas: float) -> tuple[float, float]:
+        """Inside eps_N: u2 = 0, u1 = k1 (theta_tN - theta) on the nearest branch."""
+        st = self.status
+        err = self._theta_final - theta_meas
+        err -= TWO_PI * round(err / TWO_PI)
+        if abs(err) <= self.config.yaw_tol_rad:
+            st.complete = True
+        u1, u2 = self._limit(self._k1 * err, 0.0)
+        st.theta_a_rad = self._th + err
+        return u1, u2
+
+    def _limit(self, u1: float, u2: float) -> tuple[float, float]:
+        """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""
+        lim = self._lim
+        scale = 1.0
+        which = LIMIT_NONE
+        if lim.omega_max_radps > 0.0:
+            r = abs(u1) / lim.omega_max_radps
+            if r > scale:
+                scale, which = r, LIMIT_YAW_RATE
+        if lim.v_max_mps > 0.0:
+            r = abs(u2) / lim.v_max_mps
+            if r > scale:
+                scale, which = r, LIMIT_SPEED
+        if lim.track_width_m > 0.0 and lim.wheel_speed_max_mps > 0.0:
+            r = (abs(u2) + 0.5 * lim.track_width_m * abs(u1)) / lim.wheel_speed_max_mps
+            if r > scale:
+                scale, which = r, LIMIT_WHEEL
+        if which:
+            u1 /= scale
+            u2 /= scale
+        st = self.status
+        st.limit = which
+        st.u1_radps = u1
+        st.u2_mps = u2
+        return u1, u2

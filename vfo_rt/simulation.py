@@ -1,0 +1,96 @@
+"""Offline closed loop: the controller and a unicycle integrated exactly over each period.
+
+No MAVLink, no clock: the fastest way to try a mission, and the reference the end-to-end runs
+are compared with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from vfo_rt.controller import ControllerConfig, VfoController
+from vfo_rt.planner import Plan
+from vfo_rt.unicycle import step_exact, wrap_pi
+
+
+@dataclass
+class SimResult:
+    rate_hz: float
+    passed: list[tuple[int, int, float]]  # (way-point i, seq, time s)
+    complete: bool
+    mission_time_s: float  # time the last way-point was passed (tau_N); nan if never
+    end_time_s: float  # time the final orientation was reached (or the run stopped)
+    final_pose: tuple[float, float, float]  # theta (wrapped), x, y
+    final_position_error_m: float
+    final_orientation_error_rad: float
+    max_abs_u1_radps: float
+    max_abs_u2_mps: float
+    # Per step (when recorded): t, theta (unwrapped), x, y, u1, u2, segment, theta_a, ||e||, limit
+    trace: dict[str, list[float]] = field(default_factory=dict)
+
+
+TRACE_KEYS = ("t", "theta", "x", "y", "u1", "u2", "segment", "theta_a", "e_norm", "limit")
+
+
+def simulate(
+    plan: Plan,
+    config: ControllerConfig | None = None,
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    rate_hz: float = 100.0,
+    t_max_s: float = 600.0,
+    record: bool = False,
+    settle_s: float = 0.0,
+) -> SimResult:
+    """Run the mission from start_pose (theta, x, y) until the final orientation is reached
+    (plus settle_s) or t_max_s. The plant sees each command held for one period."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    ctl = VfoController(plan, config)
+    st = ctl.status
+    dt = 1.0 / rate_hz
+    th, x, y = start_pose
+    trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS} if record else {}
+    max_u1 = max_u2 = 0.0
+    k = 0
+    n_steps = int(math.ceil(t_max_s * rate_hz))
+    done_at: float | None = None
+    t = 0.0
+    while k <= n_steps:
+        t = k * dt
+        u1, u2 = ctl.step(t, wrap_pi(th), x, y)
+        if record:
+            for key, v in zip(
+                TRACE_KEYS,
+                (t, th, x, y, u1, u2, st.segment, st.theta_a_rad, st.e_norm_m, st.limit),
+                strict=True,
+            ):
+                trace[key].append(v)
+        a1, a2 = abs(u1), abs(u2)
+        if a1 > max_u1:
+            max_u1 = a1
+        if a2 > max_u2:
+            max_u2 = a2
+        if st.complete and done_at is None:
+            done_at = t
+        if done_at is not None and t >= done_at + settle_s:
+            break
+        th, x, y = step_exact(th, x, y, u1, u2, dt)
+        k += 1
+    last = plan.waypoints[-1]
+    n = plan.n
+    tau_n = next((p[2] for p in st.passed if p[0] == n), math.nan)
+    err_th = wrap_pi(plan.theta_rad[-1] - th)
+    return SimResult(
+        rate_hz=rate_hz,
+        passed=list(st.passed),
+        complete=st.complete,
+        mission_time_s=tau_n,
+        end_time_s=t,
+        final_pose=(wrap_pi(th), x, y),
+        final_position_error_m=math.hypot(last.x_m - x, last.y_m - y),
+        final_orientation_error_rad=err_th,
+        max_abs_u1_radps=max_u1,
+        max_abs_u2_mps=max_u2,
+        trace=trace,
+    )
