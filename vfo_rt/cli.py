@@ -10,6 +10,7 @@ import sys
 # and sets `func` on the parser: func(args) -> exit status.
 _COMMANDS = (
     "vfo_rt.cli_core",  # plan, simulate
+    "vfo_rt.cli_run",  # run
     "vfo_rt.cli_mission",  # mission upload / download / clear
 )
 

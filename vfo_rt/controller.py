@@ -121,6 +121,14 @@ class VfoController:
         self._load_plan(plan)
         self.reset()
 
+    def set_config(self, config: ControllerConfig) -> None:
+        """New gains/profile/limits, effective from the next step (mission state is kept)."""
+        check_gains(self.plan.kp, self.plan.eta, config.k1)
+        self.config = config
+        self._k1 = config.k1
+        self._lim = config.limits
+        self._decel = config.profile == PROFILE_DECEL
+
     # -- mission state -----------------------------------------------------------------------
     def _load_plan(self, plan: Plan) -> None:
         self.plan = plan

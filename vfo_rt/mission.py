@@ -58,8 +58,8 @@ def _xy_scale(frame: int) -> float:
 
 
 def _scaled_int(value: float, scale: float) -> int:
-    """x/y to int32 as MISSION_ITEM_INT carries them; non-finite and out-of-range become 0 is
-    *not* done here: callers validate first, this clamps only so encoding never raises."""
+    """x/y as the int32 MISSION_ITEM_INT carries. It can't carry NaN (sent as 0) and clamps
+    out-of-range values, so encoding never raises; callers validate before sending."""
     if not math.isfinite(value):
         return 0
     v = round(value * scale)

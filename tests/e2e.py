@@ -1,0 +1,145 @@
+"""Helpers for end-to-end tests: real simulator and service processes on loopback, and a
+pymavlink ground-station client. Every process started here is killed by `Processes.close()`."""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Processes:
+    procs: list[subprocess.Popen] = field(default_factory=list)
+
+    def start(self, args: list[str], **kw) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, text=True,
+                             stdout=subprocess.PIPE, stderr=kw.pop("stderr", subprocess.DEVNULL),
+                             **kw)
+        self.procs.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+            if p.stdout:
+                p.stdout.close()
+
+
+def start_sim(procs: Processes, *extra: str) -> tuple[subprocess.Popen, int]:
+    """Start vfo-sim on a free TCP port; returns (process, port) once it listens."""
+    p = procs.start(["-m", "firmware_sim", "--tcp", "127.0.0.1:0", "--quiet", *extra])
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        m = re.search(r"listening on tcp:127\.0\.0\.1:(\d+)", line or "")
+        if m:
+            return p, int(m.group(1))
+        if p.poll() is not None:
+            break
+    raise RuntimeError("vfo-sim did not start")
+
+
+def start_service(procs: Processes, vehicle_port: int, *extra: str,
+                  gcs_port: int | None = None) -> tuple[subprocess.Popen, int]:
+    gcs_port = gcs_port or free_port()
+    p = procs.start(["-m", "vfo_rt.cli", "run", "--vehicle", f"tcp:127.0.0.1:{vehicle_port}",
+                     "--gcs", f"udpin:127.0.0.1:{gcs_port}", *extra])
+    return p, gcs_port
+
+
+class Gcs:
+    """A minimal ground station over pymavlink (sys 255, comp 190)."""
+
+    def __init__(self, port: int, sysid: int = 255) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid,
+                                               source_component=190)
+        self.statustexts: list[str] = []
+        self.reached: list[int] = []
+        self._hb = 0.0
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self._hb >= 0.5:
+            self._hb = now
+            self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def recv(self, types=None, timeout: float = 5.0, cond=None):
+        """Next message of the given types (bookkeeping STATUSTEXT / ITEM_REACHED on the way)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.heartbeat()
+            m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if m is None:
+                continue
+            t = m.get_type()
+            if t == "STATUSTEXT":
+                self.statustexts.append(m.text)
+            elif t == "MISSION_ITEM_REACHED":
+                self.reached.append(m.seq)
+            if (types is None or t in types) and (cond is None or cond(m)):
+                return m
+        return None
+
+    def wait_heartbeat(self, timeout: float = 15.0):
+        m = self.recv(["HEARTBEAT"], timeout, cond=lambda m: m.get_srcSystem() == 1
+                      and m.get_srcComponent() == 1)
+        if m is None:
+            raise TimeoutError("no heartbeat from the service")
+        self.conn.target_system, self.conn.target_component = 1, 1
+        return m
+
+    def command(self, cmd: int, *params: float, timeout: float = 5.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        return self.recv(["COMMAND_ACK"], timeout, cond=lambda m: m.command == cmd)
+
+    def set_param(self, name: str, value: float, timeout: float = 5.0):
+        self.conn.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
+        return self.recv(["PARAM_VALUE"], timeout,
+                         cond=lambda m: m.param_id.rstrip("\x00") == name)
+
+    def arm(self):
+        return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def set_mode(self, mode: int):
+        return self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+
+    def wait_text(self, pattern: str, timeout: float) -> re.Match | None:
+        rx = re.compile(pattern)
+        for t in self.statustexts:
+            if m := rx.search(t):
+                return m
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = self.recv(["STATUSTEXT"], deadline - time.monotonic())
+            if m is not None and (hit := rx.search(m.text)):
+                return hit
+        return None

@@ -1,0 +1,106 @@
+"""The service end to end: the real simulator process in lockstep, the real service process,
+and a pymavlink ground station, all over loopback."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import replace
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from tests.e2e import Gcs, Processes, start_service, start_sim
+from tests.paper import tables
+from vfo_rt.mission_client import MissionTransferError, download, upload
+from vfo_rt.mission_files import builtin_mission, read_mission_file
+
+START = "0,-4,3.5"
+
+
+@pytest.fixture
+def rig(tmp_path):
+    procs = Processes()
+    gcs = None
+    try:
+        _sim, port = start_sim(procs, "--lockstep", "--start", START)
+        _svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", "100",
+                                    "--state-dir", str(tmp_path / "state"))
+        gcs = Gcs(gport)
+        gcs.wait_heartbeat()
+        yield gcs
+    finally:
+        if gcs is not None:
+            gcs.close()
+        procs.close()
+
+
+def fly(gcs: Gcs, mission: str, profile: int = 0) -> dict[int, float]:
+    assert gcs.set_param("VFO_PROFILE", profile).param_value == profile
+    upload(gcs.conn, read_mission_file(builtin_mission(mission)))
+    assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED
+    assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+    done = gcs.wait_text(r"Mission complete", timeout=90)
+    assert done, gcs.statustexts
+    times = {}
+    for t in gcs.statustexts:
+        if m := re.search(r"Reached waypoint #(\d+) at ([\d.]+) s", t):
+            times[int(m.group(1))] = float(m.group(2))
+    return times
+
+
+@pytest.mark.parametrize("sim", ["SimA", "SimB"])
+def test_paper_missions_through_the_service(rig, sim):
+    gcs = rig
+    times = fly(gcs, sim.lower().replace("sim", "sim"), profile=0)
+    items = read_mission_file(builtin_mission(sim))
+    wp_seqs = [it.seq for it in items[1:] if it.command == mav.MAV_CMD_NAV_WAYPOINT]
+    assert sorted(times) == wp_seqs
+    assert gcs.reached[: len(wp_seqs)] == wp_seqs
+    ref = tables()[sim]
+    by_index = [times[s] for s in wp_seqs]
+    for i in (2, 3, 4):
+        assert by_index[i - 1] == pytest.approx(ref["segments"][str(i)]["tau"], abs=0.2)
+    assert by_index[-1] == pytest.approx(ref["tau_N"], abs=0.3)
+    # final pose as the service reports it to the ground station
+    gcs.conn.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                                   mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0, 0, 0, 0, 0, 0)
+    lpn = gcs.recv(["LOCAL_POSITION_NED"], 5)
+    att = gcs.recv(["ATTITUDE"], 5)
+    assert math.hypot(lpn.x - 1.5, lpn.y - 1.5) <= 0.005 + 1e-4
+    assert abs(math.remainder(att.yaw - 1.57, 2 * math.pi)) < 0.01
+    hb = gcs.recv(["HEARTBEAT"], 3, cond=lambda m: m.get_srcComponent() == 1)
+    assert hb.custom_mode == 4  # back in HOLD
+
+
+def test_refused_uploads_leave_the_mission(rig):
+    gcs = rig
+    good = read_mission_file(builtin_mission("simA"))
+    upload(gcs.conn, good)
+    bad_cases = []
+    # MISSION_ITEM_INT can't carry a NaN position; a NaN acceptance radius it can.
+    bad_cases.append((replace(good[2], param2=math.nan), "MAV_MISSION_INVALID_PARAM2"))
+    bad_cases.append((replace(good[2], frame=mav.MAV_FRAME_BODY_NED), "UNSUPPORTED_FRAME"))
+    bad_cases.append((replace(good[2], command=mav.MAV_CMD_NAV_LOITER_UNLIM), "UNSUPPORTED"))
+    bad_cases.append((replace(good[2], x=good[1].x, y=good[1].y), "MAV_MISSION_INVALID"))
+    for bad, name in bad_cases:
+        items = list(good)
+        items[2] = bad
+        with pytest.raises(MissionTransferError) as ei:
+            upload(gcs.conn, items)
+        assert name in str(ei.value)
+        assert same_mission(download(gcs.conn), good)
+
+
+def same_mission(a, b) -> bool:
+    """Equal as the vehicle stores them (params travel as float32)."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        if (x.seq, x.frame, x.command) != (y.seq, y.frame, y.command):
+            return False
+        for f in ("param1", "param2", "param3", "param4", "x", "y", "z"):
+            u, v = getattr(x, f), getattr(y, f)
+            if not (u == pytest.approx(v, rel=1e-6, abs=1e-6) or (math.isnan(u) and math.isnan(v))):
+                return False
+    return True

@@ -1,0 +1,104 @@
+"""`vfo-rt run`: start the control service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from vfo_rt.service import Service
+
+
+def _default_state_dir() -> Path:
+    from vfo_rt.service import default_state_dir
+
+    return default_state_dir()
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicle", default="tcp:127.0.0.1:5760", metavar="URL",
+                   help="firmware link (tcp:/tcpin:/udpin:/udpout: or a serial device); "
+                        "default tcp:127.0.0.1:5760, where vfo-sim and ArduPilot SITL listen")
+    p.add_argument("--gcs", action="append", metavar="URL",
+                   help="ground-station link, repeatable; default udpout:127.0.0.1:14550")
+    p.add_argument("--baud", type=int, default=115200, help="serial baud rate (115200)")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (SYSID_THISMAV)")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="control rate, 10..500 Hz (default: VFO_RATE_HZ parameter, 50)")
+    p.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
+                   help="wall: fixed-rate deadlines on the monotonic clock; vehicle: one tick "
+                        "per odometry sample at the firmware's time (for --speedup/--lockstep)")
+    p.add_argument("--state-dir", type=Path, default=None,
+                   help="where mission and parameters persist (default $XDG_STATE_HOME/vfo-rt, "
+                        "else ~/.local/state/vfo-rt)")
+    p.add_argument("--no-state", action="store_true", help="persist nothing")
+    p.add_argument("--control-log", type=Path, default=None,
+                   help="write per-tick controller internals as JSON lines")
+    p.add_argument("--tlog", type=Path, default=None, help="record a MAVProxy-style .tlog")
+    p.add_argument("--gcs-allow", default=None, metavar="IDS",
+                   help="comma-separated ground-station system ids allowed to change state")
+    p.add_argument("--signing-key", type=Path, default=None,
+                   help="32-byte MAVLink 2 signing key file for the ground-station links")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def build_service(args: argparse.Namespace) -> Service:
+    from vfo_rt.links import open_link
+    from vfo_rt.service import COMPANION_COMPID, Service, ServiceConfig
+
+    if args.rate_hz is not None and not 10 <= args.rate_hz <= 500:
+        raise ValueError(f"--rate-hz must be in 10..500, got {args.rate_hz}")
+    state_dir = None if args.no_state else (args.state_dir or _default_state_dir())
+    allow = None
+    if args.gcs_allow:
+        allow = frozenset(int(s) for s in args.gcs_allow.split(",") if s.strip())
+    sysid = args.sysid or 1
+    cfg = ServiceConfig(sysid=sysid, rate_hz=args.rate_hz, clock=args.clock, state_dir=state_dir,
+                        gcs_allow=allow, control_log=args.control_log)
+    vehicle = open_link(args.vehicle, source_system=sysid, source_component=COMPANION_COMPID,
+                        baud=args.baud)
+    gcs = [open_link(u, source_system=sysid, source_component=1, baud=args.baud)
+           for u in (args.gcs or ["udpout:127.0.0.1:14550"])]
+    svc = Service(cfg, vehicle, gcs)
+    if getattr(args, "signing_key", None):
+        from vfo_rt.signing import enable_signing
+
+        enable_signing(svc, args.signing_key.read_bytes())
+    if getattr(args, "tlog", None):
+        from vfo_rt.tlog import attach_tlog
+
+        attach_tlog(svc, args.tlog)
+    return svc
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        svc = build_service(args)
+    except (ValueError, OSError) as exc:
+        print(f"vfo-rt run: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"vfo-rt run: vehicle {args.vehicle}, gcs {', '.join(args.gcs or ['udpout:127.0.0.1:14550'])}, "
+          f"{svc.rate_hz:g} Hz, clock {args.clock}", flush=True)
+    try:
+        svc.run(stop)
+    finally:
+        svc.close()
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the control service",
+                       description="The fixed-rate VFO controller between a rover's firmware "
+                                   "and ground stations.")
+    add_run_options(p)
+    p.set_defaults(func=cmd_run)

@@ -1,0 +1,88 @@
+"""The loop's periodic jobs in one table, ArduPilot SCHED_TASK style: (job, rate, budget).
+
+`rate_hz = 0` means every control tick. Jobs on the WALL clock keep ground-station timing
+(heartbeats, protocol timeouts) real even when the control loop follows the firmware's clock.
+A job that takes longer than its budget is counted, never skipped or retried.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+LOOP, WALL = "loop", "wall"
+
+
+@dataclass(frozen=True, slots=True)
+class Task:
+    name: str
+    rate_hz: float  # 0: every tick
+    budget_us: int
+    clock: str = WALL
+
+
+# The one table. The service binds each name to its method `job_<name>`.
+SCHEDULE: tuple[Task, ...] = (
+    Task("control", 0, 1000, LOOP),  # controller step on the latest odometry, setpoint out
+    Task("telemetry", 50, 1000),  # each GCS stream at its own interval
+    Task("protocols", 20, 500),  # mission/parameter retries and timeouts
+    Task("failsafes", 10, 200),  # odometry timeout, ground station lost
+    Task("vehicle_upkeep", 2, 500),  # companion heartbeat, firmware arm/mode, streams
+    Task("loop_report", 0.1, 500),  # loop statistics log line
+)
+
+
+@dataclass(slots=True)
+class _Entry:
+    task: Task
+    fn: Callable[[float, float], None]
+    next_s: float = 0.0
+    runs: int = 0
+    overruns: int = 0
+    max_us: float = 0.0
+
+
+@dataclass
+class Scheduler:
+    entries: list[_Entry] = field(default_factory=list)
+
+    @classmethod
+    def bind(cls, owner: object, table: tuple[Task, ...] = SCHEDULE) -> Scheduler:
+        return cls([_Entry(t, getattr(owner, f"job_{t.name}")) for t in table])
+
+    def run(self, loop_s: float, wall_s: float, loop_jobs: bool = True) -> None:
+        """Run every job that is due; fn(loop_s, wall_s). loop_jobs=False runs only the
+        wall-clock jobs (the firmware's clock has not moved)."""
+        for e in self.entries:
+            t = e.task
+            if t.clock == LOOP and not loop_jobs:
+                continue
+            now = loop_s if t.clock == LOOP else wall_s
+            if t.rate_hz > 0.0:
+                if now < e.next_s:
+                    continue
+                period = 1.0 / t.rate_hz
+                # Stay on the grid, but never queue catch-up runs after a stall.
+                e.next_s = e.next_s + period if e.next_s else now + period
+                if e.next_s <= now:
+                    e.next_s = now + period
+            t0 = time.perf_counter()
+            e.fn(loop_s, wall_s)
+            us = (time.perf_counter() - t0) * 1e6
+            e.runs += 1
+            if us > e.max_us:
+                e.max_us = us
+            if us > t.budget_us:
+                e.overruns += 1
+
+    def reset_wall(self) -> None:
+        for e in self.entries:
+            e.next_s = 0.0
+
+    def summary(self) -> list[dict]:
+        return [
+            {"job": e.task.name, "rate_hz": e.task.rate_hz, "budget_us": e.task.budget_us,
+             "runs": e.runs, "overruns": e.overruns, "max_us": round(e.max_us, 1)}
+            for e in self.entries
+        ]
