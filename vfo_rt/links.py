@@ -15,6 +15,10 @@ URL forms (pymavlink's spelling; HOST may be a name, an IPv4 address or `[IPv6]`
 Every I/O error is counted and turns into "disconnected"/"dropped", never an exception: the control
 loop must keep its rate whatever the vehicle or the ground stations do. poll() and send() take no
 lock and make one syscall per socket when there is nothing to do.
+
+Parsing is pymavlink's robust parser: garbage comes back as BAD_DATA, which we count and drop. Its
+limit: a stray 0xFD/0xFE byte in a byte stream (TCP, serial) is taken as a frame start and the
+bogus frame may swallow the valid frame that follows (UDP is safe: we resync per datagram).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import errno
 import os
 import select
 import socket
+import termios
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -136,8 +141,7 @@ class Link:
         self._ever_connected = False
         self._last_tx_ok = False
         self._announce = False
-        self._rxbuf = bytearray(RX_CHUNK)
-        self._rxview = memoryview(self._rxbuf)
+        self._rxview = memoryview(bytearray(RX_CHUNK))  # reused by every read: no per-poll alloc
 
     # --- public API ------------------------------------------------------------------------------
     def fileno(self) -> int | None:
@@ -301,7 +305,9 @@ class _RetryingStreamLink(Link):
 
 
 class TcpClientLink(_RetryingStreamLink):
-    def __init__(self, url: str, family: int, addr: tuple, source_system: int, source_component: int) -> None:
+    def __init__(
+        self, url: str, family: int, addr: tuple, source_system: int, source_component: int
+    ) -> None:
         super().__init__(url, source_system, source_component)
         self._family = family
         self._addr = addr
@@ -342,6 +348,15 @@ class TcpClientLink(_RetryingStreamLink):
         if err:
             self._lost(os.strerror(err))
             return False
+        try:
+            # Linux "self-connect": with no listener on a port inside the ephemeral range, the
+            # kernel may pick that very port for us and the socket connects to itself.
+            if s.getsockname() == s.getpeername():
+                self._lost("connected to itself (no listener)")
+                return False
+        except OSError as e:
+            self._lost(e)
+            return False
         _reset_parser(self.mav)
         self._st = _Stream(s.send, self.mav, self._addr, s)
         self._connected_now()
@@ -361,7 +376,9 @@ class SerialLink(_RetryingStreamLink):
     """pyserial opens and configures the tty (O_NONBLOCK); I/O then goes straight to the fd,
     because pyserial's read() adds a select() per call and its write() spins on EAGAIN."""
 
-    def __init__(self, url: str, device: str, baud: int, source_system: int, source_component: int) -> None:
+    def __init__(
+        self, url: str, device: str, baud: int, source_system: int, source_component: int
+    ) -> None:
         super().__init__(url, source_system, source_component)
         self.device = device
         self.baud = baud
@@ -371,14 +388,22 @@ class SerialLink(_RetryingStreamLink):
     def _progress_connect(self, now_s: float) -> bool:
         if now_s < self._next_try:
             return False
+        ser = None
         try:
             ser = serial.Serial(self.device, self.baud, timeout=0, write_timeout=0)
-        except (serial.SerialException, OSError, ValueError) as e:
+            fd = ser.fileno()
+            # pyserial leaves VMIN=0, so read() of an idle tty returns b"" exactly like a hung-up
+            # one. VMIN=1 with O_NONBLOCK makes "no data" EAGAIN and leaves b"" for hang-up.
+            attr = termios.tcgetattr(fd)
+            attr[6][termios.VMIN], attr[6][termios.VTIME] = 1, 0
+            termios.tcsetattr(fd, termios.TCSANOW, attr)
+        except (serial.SerialException, OSError, ValueError, termios.error) as e:
+            if ser is not None:
+                ser.close()
             self._error(e)
             self._next_try = now_s + RECONNECT_S
             return False
         self._ser = ser
-        fd = ser.fileno()
         _reset_parser(self.mav)
         self._st = _Stream(lambda data: os.write(fd, data), self.mav, self.device, ser)
         self._connected_now()
@@ -402,7 +427,9 @@ class TcpServerLink(Link):
     """tcpin: accepts up to TCP_MAX_CLIENTS clients, each with its own parser (separate byte
     streams must not share parse state); the encoder and signing state stay on link.mav."""
 
-    def __init__(self, url: str, family: int, addr: tuple, source_system: int, source_component: int) -> None:
+    def __init__(
+        self, url: str, family: int, addr: tuple, source_system: int, source_component: int
+    ) -> None:
         super().__init__(url, source_system, source_component)
         self._src = (source_system, source_component)
         ls = socket.socket(family, socket.SOCK_STREAM)
@@ -447,12 +474,15 @@ class TcpServerLink(Link):
             st = self._clients.get(fd)
             if st is not None and budget > 0:
                 budget -= self._read_client(fd, st, budget, out)
-        for fd, st in list(self._clients.items()):
+        dead: list[tuple[int, OSError]] = []  # dropped after the loop: no dict copy per poll
+        for fd, st in self._clients.items():
             if st.pending:
                 try:
                     st.flush()
                 except OSError as e:
-                    self._drop_client(fd, e)
+                    dead.append((fd, e))
+        for fd, e in dead:
+            self._drop_client(fd, e)
 
     def _accept(self) -> None:
         while True:
@@ -535,7 +565,13 @@ class UdpLink(Link):
     """
 
     def __init__(
-        self, url: str, family: int, addr: tuple, listen: bool, source_system: int, source_component: int
+        self,
+        url: str,
+        family: int,
+        addr: tuple,
+        listen: bool,
+        source_system: int,
+        source_component: int,
     ) -> None:
         super().__init__(url, source_system, source_component)
         self.listen = listen
@@ -666,7 +702,7 @@ def _resolve(url: str, host: str, port: int, kind: int, server: bool) -> tuple[i
 
 def _serial_target(url: str, baud: int) -> tuple[str, int]:
     if url.startswith("serial:"):
-        dev = url[len("serial:"):]
+        dev = url[len("serial:") :]
         head, sep, tail = dev.rpartition(":")  # by-path names contain ':' - only digits are a baud
         if sep and tail.isdigit():
             dev, baud = head, int(tail)
