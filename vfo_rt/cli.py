@@ -12,6 +12,9 @@ _COMMANDS = (
     "vfo_rt.cli_core",  # plan, simulate
     "vfo_rt.cli_run",  # run
     "vfo_rt.cli_mission",  # mission upload / download / clear
+    "vfo_rt.cli_plot",  # plot
+    "vfo_rt.cli_demo",  # demo
+    "vfo_rt.cli_keygen",  # keygen
 )
 
 
