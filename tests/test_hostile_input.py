@@ -13,8 +13,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.hostile import ByteLink, encoder
 from vfo_rt.clock import SimClock
+from vfo_rt.memlink import MemoryLink as ByteLink
+from vfo_rt.memlink import encoder, hostile_inputs
 from vfo_rt.mission import to_mission_item_int
 from vfo_rt.mission_files import builtin_mission, read_mission_file
 from vfo_rt.service import Service, ServiceConfig
@@ -162,43 +163,10 @@ def test_hostile_fields_are_refused(rig, msgs):
     feed(rig, [bytes(m.pack(GCS, force_mavlink1=v1 and m.id < 256)) for m, v1 in msgs])
 
 
-def _bulk_inputs(rnd: random.Random, n: int) -> list[bytes]:
-    """Fast seeded generator for the bulk run: the same families as the strategies above."""
-    out: list[bytes] = []
-    bad_f = [math.nan, math.inf, -math.inf]
-    for _ in range(n):
-        k = rnd.random()
-        if k < 0.3:
-            out.append(rnd.randbytes(rnd.randint(1, 280)))
-        elif k < 0.65:
-            b = bytearray(rnd.choice(VALID))
-            for _ in range(rnd.randint(1, 3)):
-                b[rnd.randrange(len(b))] ^= rnd.randint(1, 255)
-            if rnd.random() < 0.3:
-                b = b[: rnd.randrange(len(b))]
-            out.append(bytes(b))
-        else:
-            c = rnd.randrange(4)
-            if c == 0:
-                m = mav.MAVLink_param_set_message(1, 1, rnd.choice([b"VFO_KP", b"NOPE", b"WP_SPEED"]),
-                                                  rnd.choice(bad_f + [-5.0, 1e12]), 9)
-            elif c == 1:
-                m = mav.MAVLink_command_long_message(1, 1, rnd.choice([400, 176, 300, 224]), 0,
-                                                     *([rnd.choice(bad_f)] * 7))
-            elif c == 2:
-                m = mav.MAVLink_mission_count_message(1, 1, rnd.choice([65535, 20000]), 0)
-            else:
-                m = mav.MAVLink_mission_item_int_message(
-                    1, 1, rnd.randrange(65536), rnd.randrange(256), rnd.randrange(65536), 0, 1,
-                    rnd.choice(bad_f), math.nan, 0, 0, rnd.randrange(-2**31, 2**31), 0, 0, 0)
-            out.append(bytes(m.pack(GCS, force_mavlink1=rnd.random() < 0.2 and m.id < 256)))
-    return out
-
-
 @settings(max_examples=10, deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.integers(0, 2**32 - 1))
 def test_bulk_seeded_hostile_stream(rig, seed):
-    feed(rig, _bulk_inputs(random.Random(seed), 10_000))
+    feed(rig, hostile_inputs(random.Random(seed), 10_000))
 
 
 def test_at_least_1e5_inputs_ran():

@@ -12,8 +12,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, start_service, start_sim
-from tests.hostile import ByteLink, encoder
 from vfo_rt.clock import SimClock
+from vfo_rt.memlink import MemoryLink as ByteLink
+from vfo_rt.memlink import encoder
 from vfo_rt.service import Service, ServiceConfig
 from vfo_rt.signing import (
     SigningKeyError,
