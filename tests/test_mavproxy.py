@@ -93,11 +93,11 @@ def test_mavproxy_flies_a_mission(tmp_path):
         listed = con.expect("p4=90.0", 15)
         assert "149.16524" in listed
         con.send("param show WP_SPEED")
-        assert "0.4" in con.expect("WP_SPEED", 10)
+        con.expect("WP_SPEED         0.4", 10)
         con.send("param set WP_SPEED 0.5")
         con.expect("Re-planned after WP_SPEED change", 10)
         con.send("param show WP_SPEED")
-        assert "0.5" in con.expect("WP_SPEED", 10)
+        con.expect("WP_SPEED         0.5", 10)
         con.send("arm throttle")
         con.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10)
         con.send("mode AUTO")  # MAVProxy sends only the mode change to start
