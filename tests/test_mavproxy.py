@@ -96,8 +96,15 @@ def test_mavproxy_flies_a_mission(tmp_path):
         con.expect("WP_SPEED         0.4", 10)
         con.send("param set WP_SPEED 0.5")
         con.expect("Re-planned after WP_SPEED change", 10)
-        con.send("param show WP_SPEED")
-        con.expect("WP_SPEED         0.5", 10)
+        for _ in range(10):  # its cache updates when our PARAM_VALUE arrives
+            con.send("param show WP_SPEED")
+            try:
+                con.expect("WP_SPEED         0.5", 1)
+                break
+            except AssertionError:
+                continue
+        else:
+            raise AssertionError("WP_SPEED never read back as 0.5")
         con.send("arm throttle")
         con.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10)
         con.send("mode AUTO")  # MAVProxy sends only the mode change to start
