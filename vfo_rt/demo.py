@@ -1,0 +1,556 @@
+"""The one-command demo: simulator + service as separate processes, driven like a ground station.
+
+`vfo-sim` and `vfo-rt run` talk real MAVLink over TCP; this process then does over UDP what an
+operator's ground station would (parameters, mission upload, arm, AUTO), prints the service's
+progress, and compares the run with the paper's Tables 1-4 where the mission is one of its.
+Children are always stopped: on success, on errors, on Ctrl-C and on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from vfo_rt.mission import MissionItem
+from vfo_rt.mission_files import read_mission_file, resolve_mission
+from vfo_rt.params import ParamStore
+from vfo_rt.planner import Plan
+from vfo_rt.route import RouteError, RouteSettings, build_route
+
+MODE_HOLD, MODE_AUTO = 4, 10
+SVC = (1, 1)  # the service's system / component id toward ground stations
+# The paper's Section 6 (Tables 1-4): tau_i by way-point index, tau_N, theta_t1..theta_tN.
+PAPER: dict[str, dict[str, Any]] = {
+    "sima": {"name": "SimA", "tau": {2: 12.9, 3: 16.4, 4: 19.4}, "tau_n": 39.6,
+             "theta_t": (-1.5, 1.05, -1.17, 0.01, 1.57)},
+    "simb": {"name": "SimB", "tau": {2: 13.1, 3: 16.6, 4: 19.6}, "tau_n": 39.8,
+             "theta_t": (-5.02, -3.31, -1.17, 0.01, 1.57)},
+}
+_REACHED = re.compile(r"Reached waypoint #(\d+) at ([-\d.]+) s")
+_COMPLETE = re.compile(r"Mission complete: tau_N ([-\d.]+) s")
+STOP_GRACE_S = 5.0  # SIGTERM, then SIGKILL after this long
+
+
+class DemoError(RuntimeError):
+    """Setup or protocol failure; the message says what to look at."""
+
+
+@dataclass
+class DemoConfig:
+    mission: str = "simA"
+    lockstep: bool = False
+    speedup: float | None = None  # None: real time (or lockstep)
+    gcs_urls: Sequence[str] = ()
+    rate_hz: float = 100.0
+    out_dir: Path = Path("vfo-demo-out")
+    profile: str | None = None  # None: paper for simA/simB, decel otherwise
+    timeout_s: float | None = None  # wall time for the driving phase; None: from the clock
+    tlog: bool = True
+    python: str = sys.executable
+
+    @property
+    def vehicle_clock(self) -> bool:
+        return self.lockstep or self.speedup is not None
+
+
+@dataclass
+class Mission:
+    key: str  # lower-case stem: "sima", "simb", or a file's
+    items: list[MissionItem]
+    plan: Plan
+    start: tuple[float, float, float]  # theta, x, y in the sim's local NED frame
+    sim_home: tuple[float, float, float] | None  # lat, lon, alt when the home row is global
+
+
+@dataclass
+class RunLog:
+    """What the ground station saw."""
+
+    reached: dict[int, float] = field(default_factory=dict)  # seq -> time s (service's clock)
+    reached_msgs: list[int] = field(default_factory=list)  # MISSION_ITEM_REACHED seqs
+    tau_n: float | None = None
+    complete: bool = False
+    ended_in_hold: bool = False
+    texts: list[str] = field(default_factory=list)
+    auto_wall_s: float = 0.0
+    done_wall_s: float = 0.0
+    final_pose: tuple[float, float, float] | None = None  # theta, x, y from telemetry at the end
+
+
+# --- the mission -----------------------------------------------------------------------------
+
+
+def route_settings() -> RouteSettings:
+    """The service's defaults (it runs with --no-state), so the local plan is the service's."""
+    p = ParamStore().get
+    return RouteSettings(kp=float(p("VFO_KP")), eta=float(p("VFO_ETA")),
+                         u2_mps=float(p("WP_SPEED")), eps_m=float(p("WP_RADIUS")))
+
+
+def load_mission(name: str) -> Mission:
+    path = resolve_mission(name)
+    items = read_mission_file(path)
+    if not items:
+        raise DemoError(f"{path}: empty mission")
+    home = items[0]
+    sim_home = None
+    if home.is_global and (abs(home.x) > 1e-9 or abs(home.y) > 1e-9):
+        # Global mission: the sim's local origin is put at the home row, the rover starts there.
+        sim_home = (home.x, home.y, home.z)
+        start = (0.0, 0.0, 0.0)
+    elif home.is_global:
+        start = (0.0, 0.0, 0.0)
+    else:
+        start = (0.0, home.x, home.y)
+    try:
+        route = build_route(items, route_settings(), start_xy=(start[1], start[2]))
+    except RouteError as exc:
+        raise DemoError(f"{path}: {exc}") from None
+    if route.plan is None:
+        raise DemoError(f"{path}: the mission has no way-points")
+    return Mission(Path(path).stem.lower(), items, route.plan, start, sim_home)
+
+
+# --- processes -------------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    # Linux: children get SIGTERM if the demo itself is SIGKILLed, so none outlive it.
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Children:
+    """The demo's child processes; stop() ends them all (SIGTERM, then SIGKILL)."""
+
+    def __init__(self) -> None:
+        self.procs: list[tuple[str, subprocess.Popen, Any]] = []
+
+    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
+        logf = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        kw: dict[str, Any] = {"preexec_fn": _die_with_parent} if sys.platform == "linux" else {}
+        try:
+            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=logf,
+                                 stderr=subprocess.STDOUT, env=env, **kw)
+        except OSError:
+            logf.close()
+            raise
+        self.procs.append((name, p, logf))
+        return p
+
+    def check_alive(self) -> None:
+        for name, p, logf in self.procs:
+            if p.poll() is not None:
+                raise DemoError(f"{name} exited with status {p.returncode}; see {logf.name}")
+
+    def stop(self) -> None:
+        # Newest first: the service before the sim, so it doesn't report a lost firmware link.
+        for _name, p, _f in reversed(self.procs):
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + STOP_GRACE_S
+        for _name, p, _f in reversed(self.procs):
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for _name, _p, f in self.procs:
+            f.close()
+        self.procs.clear()
+
+
+def wait_for_line(log_path: Path, pattern: re.Pattern[str], proc: subprocess.Popen,
+                  timeout_s: float) -> re.Match[str]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        text = log_path.read_text(errors="replace") if log_path.exists() else ""
+        m = pattern.search(text)
+        if m:
+            return m
+        if proc.poll() is not None:
+            raise DemoError(f"{proc.args[2]} exited ({proc.returncode}): {text.strip()[-400:]}")
+        time.sleep(0.02)
+    raise DemoError(f"no {pattern.pattern!r} in {log_path} after {timeout_s:g} s")
+
+
+def sim_argv(cfg: DemoConfig, m: Mission) -> list[str]:
+    th, x, y = m.start
+    argv = [cfg.python, "-m", "firmware_sim", "--tcp", "127.0.0.1:0", f"--start={th},{x},{y}",
+            f"--odom-rate={cfg.rate_hz:g}", "--quiet"]
+    if m.sim_home is not None:
+        argv.append("--home={},{},{}".format(*m.sim_home))
+    if cfg.lockstep:
+        argv.append("--lockstep")
+    elif cfg.speedup is not None:
+        argv.append(f"--speedup={cfg.speedup:g}")
+    return argv
+
+
+def service_argv(cfg: DemoConfig, sim_port: int, gcs_port: int) -> list[str]:
+    argv = [cfg.python, "-m", "vfo_rt.cli", "run", "--vehicle", f"tcp:127.0.0.1:{sim_port}",
+            "--gcs", f"udpin:127.0.0.1:{gcs_port}"]
+    for url in cfg.gcs_urls:
+        argv += ["--gcs", url]
+    argv += ["--clock", "vehicle" if cfg.vehicle_clock else "wall", f"--rate-hz={cfg.rate_hz:g}",
+             "--no-state", "--control-log", str(cfg.out_dir / "control.jsonl")]
+    if cfg.tlog:
+        argv += ["--tlog", str(cfg.out_dir / "run.tlog")]
+    return argv
+
+
+# --- the ground station ----------------------------------------------------------------------
+
+
+class GroundStation:
+    """A pymavlink connection acting as operator: heartbeats at 1 Hz from every wait, so the
+    service always knows us, and bounded request/answer exchanges."""
+
+    def __init__(self, url: str, children: Children) -> None:
+        from vfo_rt.mission_client import connect
+
+        self.conn = connect(url, source_system=255, source_component=190)
+        self.children = children
+        self._next_beat = 0.0
+        self._next_check = 0.0
+        self.on_message: Callable[[Any], None] | None = None
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def beat(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_beat:
+            self._next_beat = now + 1.0
+            self.conn.mav.send(mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
+
+    def recv(self, timeout_s: float) -> Any | None:
+        """Next message from the service within timeout_s (None on timeout); everything seen
+        goes through on_message first."""
+        deadline = time.monotonic() + timeout_s
+        while (now := time.monotonic()) < deadline:
+            self.beat()
+            if now >= self._next_check:  # a dead child must end the wait, not the timeout
+                self._next_check = now + 0.5
+                self.children.check_alive()
+            m = self.conn.recv_match(blocking=True, timeout=min(0.1, deadline - now))
+            if m is None:
+                continue
+            if m.get_type() == "BAD_DATA" or (m.get_srcSystem(), m.get_srcComponent()) != SVC:
+                continue
+            if self.on_message is not None:
+                self.on_message(m)
+            return m
+        return None
+
+    def wait(self, pred: Callable[[Any], bool], timeout_s: float) -> Any | None:
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            m = self.recv(left)
+            if m is not None and pred(m):
+                return m
+        return None
+
+    def set_param(self, name: str, value: float, ptype: int, tries: int = 3) -> None:
+        for _ in range(tries):
+            self.conn.mav.send(mav.MAVLink_param_set_message(*SVC, name.encode(), value, ptype))
+            ans = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 1.0)
+            if ans is not None:
+                if abs(ans.param_value - value) > 1e-6:
+                    raise DemoError(f"{name} refused: still {ans.param_value:g}")
+                return
+        raise DemoError(f"no PARAM_VALUE for {name} after {tries} tries")
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 1.0) -> int | None:
+        """COMMAND_LONG -> its MAV_RESULT, None without an answer. A refusal's reason comes as
+        a STATUSTEXT, which on_message shows."""
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.conn.mav.send(mav.MAVLink_command_long_message(*SVC, cmd, 0, *p))
+        ack = self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s)
+        return None if ack is None else int(ack.result)
+
+
+# --- the run ---------------------------------------------------------------------------------
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the demo like Ctrl-C does, through the same clean-up."""
+    def on_term(_sig: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def default_timeout_s(cfg: DemoConfig, plan: Plan) -> float:
+    if cfg.timeout_s is not None:
+        return cfg.timeout_s
+    if cfg.lockstep:
+        return 120.0
+    # The bounds (44) are loose (about 2.5x the paper's times): generous but finite.
+    bound = plan.predicted_duration_s or 300.0
+    return 30.0 + 1.5 * bound / (cfg.speedup or 1.0)
+
+
+def final_pose(gcs: GroundStation, timeout_s: float = 1.0) -> tuple[float, float, float] | None:
+    """The pose the service reports once stopped: the next LOCAL_POSITION_NED and ATTITUDE.
+    (The control log ends one tick early: the completing tick is not driving any more.)"""
+    got: dict[str, Any] = {}
+
+    def both(m: Any) -> bool:
+        if m.get_type() in ("LOCAL_POSITION_NED", "ATTITUDE"):
+            got[m.get_type()] = m
+        return len(got) == 2
+
+    if gcs.wait(both, timeout_s) is None:
+        return None
+    return float(got["ATTITUDE"].yaw), float(got["LOCAL_POSITION_NED"].x), \
+        float(got["LOCAL_POSITION_NED"].y)
+
+
+def _last_text(log: RunLog) -> str:
+    return log.texts[-1] if log.texts else "no reason given"
+
+
+def drive(gcs: GroundStation, m: Mission, cfg: DemoConfig, log: RunLog,
+          say: Callable[[str], None]) -> None:
+    """Parameters, mission, arm, AUTO; then follow the mission until it ends or times out."""
+    t_wall0 = time.monotonic()
+
+    def on_message(msg: Any) -> None:
+        t = msg.get_type()
+        if t == "STATUSTEXT":
+            text = str(msg.text)
+            log.texts.append(text)
+            say(f"  [{time.monotonic() - t_wall0:6.1f} s wall] service: {text}")
+            if (r := _REACHED.search(text)) is not None:
+                log.reached.setdefault(int(r.group(1)), float(r.group(2)))
+            elif (c := _COMPLETE.search(text)) is not None:
+                log.tau_n = float(c.group(1))
+                log.complete = True
+        elif t == "MISSION_ITEM_REACHED" and msg.seq not in log.reached_msgs:
+            log.reached_msgs.append(int(msg.seq))
+
+    gcs.on_message = on_message
+    if gcs.wait(lambda msg: msg.get_type() == "HEARTBEAT", 20.0) is None:
+        raise DemoError("no HEARTBEAT from the service within 20 s; see service.log")
+    say("service is up")
+    profile = cfg.profile or ("paper" if m.key in PAPER else "decel")
+    gcs.set_param("VFO_PROFILE", 0.0 if profile == "paper" else 1.0, mav.MAV_PARAM_TYPE_INT8)
+    say(f"VFO_PROFILE = {profile}")
+
+    from vfo_rt.mission_client import MissionTransferError, upload
+
+    try:
+        upload(gcs.conn, m.items, target_system=SVC[0], target_component=SVC[1],
+               progress=lambda _i, _n: gcs.beat())
+    except MissionTransferError as exc:
+        raise DemoError(f"mission upload failed: {exc}") from None
+    say(f"mission uploaded: {len(m.items)} items, {m.plan.n} way-points")
+
+    deadline = time.monotonic() + 15.0  # arming is refused until the service has odometry
+    while True:
+        res = gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        if res == mav.MAV_RESULT_ACCEPTED:
+            break
+        if time.monotonic() > deadline:
+            raise DemoError(f"arming refused (result {res}): {_last_text(log)}")
+        gcs.recv(0.3)
+    say("armed")
+    res = gcs.command(mav.MAV_CMD_DO_SET_MODE, float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                      float(MODE_AUTO))
+    if res != mav.MAV_RESULT_ACCEPTED:
+        raise DemoError(f"mode AUTO refused (result {res}): {_last_text(log)}")
+    log.auto_wall_s = time.monotonic()
+    say("mode AUTO: driving")
+
+    saw_auto = False
+    end = log.auto_wall_s + default_timeout_s(cfg, m.plan)
+    while not log.complete:
+        left = end - time.monotonic()
+        if left <= 0:
+            raise DemoError(f"mission not complete after {end - log.auto_wall_s:.0f} s wall")
+        msg = gcs.recv(left)
+        if msg is not None and msg.get_type() == "HEARTBEAT":
+            if msg.custom_mode == MODE_AUTO:
+                saw_auto = True
+            elif msg.custom_mode == MODE_HOLD and saw_auto:
+                log.ended_in_hold = True
+                break
+    log.done_wall_s = time.monotonic()
+    if log.complete:
+        log.final_pose = final_pose(gcs)
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, timeout_s=0.5)
+
+
+# --- the report ------------------------------------------------------------------------------
+
+
+def pass_times_from_log(plan: Plan, trace: dict[str, list]) -> dict[int, float]:
+    """Way-point index -> time it was passed: the first sample after which the active segment
+    index is past it, relative to the first logged sample."""
+    out: dict[int, float] = {}
+    seg, t = trace.get("segment") or [], trace.get("t") or []
+    if not t:
+        return out
+    for k in range(1, len(seg)):
+        for i in range(int(seg[k - 1]), int(seg[k])):
+            out.setdefault(i, t[k] - t[0])
+    return out
+
+
+def _fmt(v: float | None, spec: str = ".2f") -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def report(m: Mission, log: RunLog, trace: dict[str, list], say: Callable[[str], None],
+           ) -> dict[str, Any]:
+    plan = m.plan
+    paper = PAPER.get(m.key)
+    seq_to_i = {w.seq: i for i, w in enumerate(plan.waypoints, start=1)}
+    passed = {seq_to_i[s]: t for s, t in log.reached.items() if s in seq_to_i}
+    for i, t in pass_times_from_log(plan, trace).items():
+        passed.setdefault(i, t)  # a text lost on UDP: fall back to the control log
+    n = plan.n
+    title = paper["name"] if paper else m.key
+    say("")
+    say(f"{title}: planned orientations and pass times (paper = Michalek & Kozlowski 2009)")
+    say(f"{'wp':>3} {'seq':>4} {'x_m':>7} {'y_m':>7}  {'theta_t':>8} {'paper':>7}  {'kind':7}"
+        f"  {'passed_s':>8} {'paper_s':>8}")
+    for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad), start=1):
+        p_th = paper["theta_t"][i - 1] if paper and i <= len(paper["theta_t"]) else None
+        p_tau = (paper["tau_n"] if i == n else paper["tau"].get(i)) if paper else None
+        say(f"{i:>3} {w.seq:>4} {w.x_m:>7.3f} {w.y_m:>7.3f}  {th:>8.3f} {_fmt(p_th):>7}  "
+            f"{'given' if i == n else 'planned':7}  {_fmt(passed.get(i)):>8} {_fmt(p_tau, '.1f'):>8}")
+    tau_n = log.tau_n if log.tau_n is not None else passed.get(n)
+    p_tn = paper["tau_n"] if paper else None
+    say(f"mission time tau_N: {_fmt(tau_n)} s" + (f" (paper {p_tn:.1f} s)" if p_tn else ""))
+    if log.reached_msgs:
+        say("MISSION_ITEM_REACHED seq: " + " ".join(str(q) for q in log.reached_msgs))
+    res: dict[str, Any] = {"passed": passed, "tau_n": tau_n, "complete": log.complete}
+    pose, src = log.final_pose, "telemetry"
+    if pose is None and trace.get("t"):
+        pose, src = (trace["theta"][-1], trace["x"][-1], trace["y"][-1]), "last control-log sample"
+    if pose is not None:
+        last = plan.waypoints[-1]
+        th, x, y = pose
+        e_pos = math.hypot(last.x_m - x, last.y_m - y)
+        e_th = math.remainder(plan.theta_rad[-1] - th, 2.0 * math.pi)
+        say(f"final pose ({src}): theta {th:.4f} rad, x {x:.4f} m, y {y:.4f} m; errors: "
+            f"position {e_pos:.4f} m, orientation {e_th:.2e} rad")
+        res.update(final_position_error_m=e_pos, final_orientation_error_rad=e_th)
+    if trace.get("t"):
+        res["end_time_s"] = trace["t"][-1] - trace["t"][0]
+    if log.done_wall_s and log.auto_wall_s:
+        wall = log.done_wall_s - log.auto_wall_s
+        rate = f" ({res['end_time_s'] / wall:.1f}x real time)" if "end_time_s" in res and wall > 0 else ""
+        say(f"driving took {wall:.1f} s wall{rate}")
+    return res
+
+
+def write_plots(m: Mission, trace: dict[str, list], out_dir: Path,
+                say: Callable[[str], None]) -> list[Path]:
+    from vfo_rt import plots
+    from vfo_rt.controller import LIMIT_NAMES
+
+    files = [out_dir / "path.png", out_dir / "errors.png", out_dir / "inputs.png"]
+    try:
+        plots.plot_path(m.plan, trace, files[0])
+        plots.plot_errors(m.plan, trace, files[1])
+        plots.plot_inputs(trace, files[2], LIMIT_NAMES)
+    except plots.PlotError as exc:
+        say(f"no plots: {exc}")
+        return []
+    say("wrote " + ", ".join(str(f) for f in files))
+    return files
+
+
+def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
+    """0 when the mission completed, 1 when it did not, 2 for a mission that can't be run."""
+    try:
+        m = load_mission(cfg.mission)
+    except (OSError, ValueError, DemoError) as exc:
+        say(f"vfo-rt demo: {exc}")
+        return 2
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("control.jsonl", "run.tlog"):  # the service appends to its control log
+        (out / stale).unlink(missing_ok=True)
+    clock = ("lockstep" if cfg.lockstep else f"{cfg.speedup:g}x" if cfg.speedup is not None
+             else "real time")
+    say(f"demo: mission {cfg.mission} ({m.plan.n} way-points), start pose theta "
+        f"{m.start[0]:g}, x {m.start[1]:g}, y {m.start[2]:g}; {cfg.rate_hz:g} Hz, {clock}; "
+        f"output in {out}")
+    children = Children()
+    gcs: GroundStation | None = None
+    log = RunLog()
+    t0 = time.monotonic()
+    try:
+        with _sigterm_as_interrupt():
+            sim = children.start("vfo-sim", sim_argv(cfg, m), out / "sim.log")
+            port = int(wait_for_line(out / "sim.log",
+                                     re.compile(r"listening on tcp:127\.0\.0\.1:(\d+)"),
+                                     sim, 15.0).group(1))
+            gport = free_udp_port()
+            svc = children.start("vfo-rt run", service_argv(cfg, port, gport), out / "service.log")
+            say(f"vfo-sim pid {sim.pid} on tcp:127.0.0.1:{port}; vfo-rt run pid {svc.pid}, "
+                f"ground station udp:127.0.0.1:{gport}")
+            gcs = GroundStation(f"udpout:127.0.0.1:{gport}", children)
+            drive(gcs, m, cfg, log, say)
+    except DemoError as exc:
+        say(f"vfo-rt demo: {exc}")
+    except KeyboardInterrupt:
+        say("vfo-rt demo: interrupted; stopping vfo-sim and vfo-rt run")
+        raise
+    finally:
+        if gcs is not None:
+            gcs.close()
+        children.stop()  # also flushes the service's control log, read below
+    say(f"processes stopped ({time.monotonic() - t0:.1f} s in all)")
+
+    from vfo_rt.plots import load_control_log, relative_time
+
+    try:
+        trace = relative_time(load_control_log(out / "control.jsonl"))
+    except (OSError, ValueError) as exc:
+        say(f"no control log: {exc}")
+        trace = {}
+    report(m, log, trace, say)
+    if trace.get("t"):
+        write_plots(m, trace, out, say)
+    if not log.complete:
+        say("mission NOT complete" + (" (service back in HOLD)" if log.ended_in_hold else ""))
+        return 1
+    return 0

@@ -1,0 +1,454 @@
+"""Figures in the style of the paper's Figs. 4-7, plus readers for the logs they are drawn from.
+
+matplotlib is optional (`pip install vfo-rt[plot]`) and imported only when a figure is drawn,
+always with the Agg backend so that plotting works on a headless rover or CI machine.
+
+Axes follow the paper, not a map: x (north) horizontal, y (east) vertical, equal aspect, so a
+heading theta points along (cos theta, sin theta) on the page.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from vfo_rt.planner import Plan
+
+Trace = dict[str, list[Any]]
+LOG_KEYS = ("t", "theta", "x", "y", "segment", "theta_a", "e_norm", "u1", "u2", "limit")
+_INT_KEYS = frozenset({"segment", "limit"})
+_LOG_FLOOR = 1e-6  # |e| below this is drawn at the floor: log axes cannot show 0
+
+
+class PlotError(RuntimeError):
+    """matplotlib missing, or nothing to draw."""
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+    except ImportError:
+        raise PlotError("matplotlib is needed: pip install vfo-rt[plot]") from None
+    if "matplotlib.pyplot" not in sys.modules:
+        matplotlib.use("Agg")  # files only: never open a window or need a display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def wrap_pi(a: float) -> float:
+    return math.remainder(a, 2.0 * math.pi)
+
+
+# --- drawing helpers (one axes each) ----------------------------------------------------------
+
+
+def _extent(plan: Plan | None, trace: Trace | None) -> float:
+    xs: list[float] = []
+    ys: list[float] = []
+    if plan is not None:
+        xs += [w.x_m for w in plan.waypoints]
+        ys += [w.y_m for w in plan.waypoints]
+        if plan.start_xy is not None:
+            xs.append(plan.start_xy[0])
+            ys.append(plan.start_xy[1])
+    if trace:
+        xs += list(trace.get("x", ()))
+        ys += list(trace.get("y", ()))
+    if not xs:
+        return 1.0
+    return max(max(xs) - min(xs), max(ys) - min(ys), 1e-3)
+
+
+def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None) -> None:
+    """Way-points, straight segments and the orientations theta_ti (planned vs given)."""
+    L = arrow_m if arrow_m is not None else 0.08 * _extent(plan, None)
+    pts = [(w.x_m, w.y_m) for w in plan.waypoints]
+    if plan.start_xy is not None:
+        pts.insert(0, plan.start_xy)
+        ax.plot(*plan.start_xy, "ks", ms=6, mfc="none", label="start")
+    ax.plot([p[0] for p in pts], [p[1] for p in pts], ":", color="0.5", lw=1.0,
+            label="straight segments")
+    n = plan.n
+    for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad), start=1):
+        given = i == n  # only theta_tN comes from the user; S0-S7 plan the others
+        ax.plot([w.x_m, w.x_m + L * math.cos(th)], [w.y_m, w.y_m + L * math.sin(th)],
+                "-", color="tab:blue" if given else "tab:red", lw=2.5 if given else 1.8,
+                label=("given $\\theta_{tN}$" if given else "planned $\\theta_{ti}$")
+                if i in (1, n) else None)
+        ax.plot(w.x_m, w.y_m, "o", ms=5, mfc="white", mec="k", zorder=3)
+        ax.annotate(str(i), (w.x_m, w.y_m), textcoords="offset points", xytext=(5, -11),
+                    fontsize=8)
+
+
+def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None) -> None:
+    if trace and trace.get("x"):
+        xs, ys = trace["x"], trace["y"]
+        ax.plot(xs, ys, "-", color="k", lw=1.2, label="path")
+        th = trace.get("theta")
+        if th:  # a few heading marks along the path, like the robot sketches of Figs. 4-5
+            L = 0.05 * _extent(plan, trace)
+            step = max(1, len(xs) // 25)
+            for k in range(0, len(xs), step):
+                ax.plot([xs[k], xs[k] + L * math.cos(th[k])], [ys[k], ys[k] + L * math.sin(th[k])],
+                        "-", color="tab:green", lw=0.8, label="heading" if k == 0 else None)
+    if plan is not None:
+        draw_plan(ax, plan)
+    ax.set_xlabel("x (north) [m]")
+    ax.set_ylabel("y (east) [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8)
+
+
+def posture_errors(plan: Plan, trace: Trace) -> tuple[list[float], list[float], list[float]]:
+    """e = q_ti - q toward the active way-point i (the trace's segment), e_theta wrapped."""
+    n = plan.n
+    wps, ths = plan.waypoints, plan.theta_rad
+    eth: list[float] = []
+    ex: list[float] = []
+    ey: list[float] = []
+    for s, th, x, y in zip(trace["segment"], trace["theta"], trace["x"], trace["y"]):
+        i = min(max(int(s), 1), n) - 1
+        eth.append(wrap_pi(ths[i] - th))
+        ex.append(wps[i].x_m - x)
+        ey.append(wps[i].y_m - y)
+    return eth, ex, ey
+
+
+def _switch_times(trace: Trace) -> list[tuple[float, int]]:
+    """(time, way-point passed) wherever the active segment index advances."""
+    out = []
+    seg, t = trace.get("segment"), trace.get("t")
+    if not seg or not t:
+        return out
+    for k in range(1, len(seg)):
+        if seg[k] != seg[k - 1]:
+            out.append((t[k], int(seg[k - 1])))
+    return out
+
+
+def _mark_switches(ax: Any, trace: Trace, labels: bool = False) -> None:
+    for t, i in _switch_times(trace):
+        ax.axvline(t, color="0.6", lw=0.7, ls="--")
+        if labels:
+            ax.annotate(f"$\\tau_{{{i}}}$", (t, 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(2, -10), textcoords="offset points", fontsize=8, color="0.4")
+
+
+def _error_series(plan: Plan | None, trace: Trace) -> list[tuple[str, list[float]]]:
+    if plan is not None and trace.get("segment"):
+        eth, ex, ey = posture_errors(plan, trace)
+        return [("$e_\\theta$ [rad]", eth), ("$e_x$ [m]", ex), ("$e_y$ [m]", ey)]
+    # Without the plan only what the controller logged: ||e|| and theta_a - theta.
+    out = []
+    if trace.get("theta_a") and trace.get("theta"):
+        out.append(("$\\theta_a-\\theta$ [rad]",
+                    [wrap_pi(a - b) for a, b in zip(trace["theta_a"], trace["theta"])]))
+    if trace.get("e_norm"):
+        out.append(("$\\|e\\|$ [m]", list(trace["e_norm"])))
+    return out
+
+
+def _draw_errors(ax_lin: Any, ax_log: Any, plan: Plan | None, trace: Trace) -> bool:
+    t = trace.get("t") or []
+    series = _error_series(plan, trace)
+    if not t or not series:
+        return False
+    for name, e in series:
+        ax_lin.plot(t, e, lw=1.0, label=name)
+        ax_log.semilogy(t, [max(abs(v), _LOG_FLOOR) for v in e], lw=1.0, label=name)
+    ax_lin.set_ylabel("posture error")
+    ax_log.set_ylabel("|error| (log)")
+    ax_lin.set_title("errors toward the active way-point", fontsize=9)
+    for ax in (ax_lin, ax_log):
+        _mark_switches(ax, trace, labels=ax is ax_lin)
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="best", fontsize=8)
+        ax.set_xlabel("t [s]")
+    return True
+
+
+def _shade_limits(ax: Any, trace: Trace, limit_names: Sequence[str] | None) -> None:
+    """Grey bands where an actuator limit scaled the command."""
+    lim, t = trace.get("limit"), trace.get("t")
+    if not lim or not t:
+        return
+    named: set[int] = set()
+    k = 0
+    while k < len(lim):
+        if not lim[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(lim) and lim[j + 1] == lim[k]:
+            j += 1
+        code = int(lim[k])
+        name = (limit_names[code] if limit_names and 0 <= code < len(limit_names)
+                else f"limit {code}")
+        ax.axvspan(t[k], t[j], color="0.85", lw=0,
+                   label=f"limited: {name}" if code not in named else None)
+        named.add(code)
+        k = j + 1
+
+
+def _draw_inputs(ax1: Any, ax2: Any, trace: Trace, limit_names: Sequence[str] | None) -> bool:
+    t = trace.get("t") or []
+    if not t or not trace.get("u1") or not trace.get("u2"):
+        return False
+    for ax, key, label in ((ax1, "u1", "$u_1$ [rad/s]"), (ax2, "u2", "$u_2$ [m/s]")):
+        _shade_limits(ax, trace, limit_names)
+        ax.plot(t, trace[key], lw=1.0, color="tab:purple", label=label)
+        _mark_switches(ax, trace)
+        ax.set_ylabel(label)
+        ax.set_xlabel("t [s]")
+        ax.grid(True, lw=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=8)
+    ax1.set_title("control inputs", fontsize=9)
+    return True
+
+
+def _save(fig: Any, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(str(path), dpi=110)
+    _pyplot().close(fig)
+
+
+# --- figures ----------------------------------------------------------------------------------
+
+
+def plot_plan(plan: Plan, path: str | Path) -> None:
+    """Way-points, straight segments and orientations (Figs. 4-5 without a path)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    _draw_path(ax, plan, None)
+    ax.set_title(f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={plan.eta:g}", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_path(plan: Plan | None, trace: Trace, path: str | Path) -> None:
+    """The driven path over the plan (Figs. 4-5)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    _draw_path(ax, plan, trace)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_errors(plan: Plan | None, trace: Trace, path: str | Path) -> None:
+    """Posture errors vs time, linear and log |e| (Figs. 6-7)."""
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    if not _draw_errors(a, b, plan, trace):
+        plt.close(fig)
+        raise PlotError("the log has no samples to draw errors from")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_inputs(trace: Trace, path: str | Path, limit_names: Sequence[str] | None = None) -> None:
+    """u1, u2 vs time, with the intervals where a limit acted shaded."""
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    if not _draw_inputs(a, b, trace, limit_names):
+        plt.close(fig)
+        raise PlotError("the log has no u1/u2 samples")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_run(plan: Plan | None, trace: Trace, path: str | Path,
+             limit_names: Sequence[str] | None = None) -> None:
+    """One PNG: the path on top, errors (linear, log) and inputs below. Panels whose data the
+    trace lacks (e.g. no u1/u2 in a .tlog without setpoints) are left out."""
+    if not trace.get("t"):
+        raise PlotError("the trace has no samples")
+    plt = _pyplot()
+    has_err = bool(_error_series(plan, trace))
+    has_u = bool(trace.get("u1")) and bool(trace.get("u2"))
+    rows = 1 + int(has_err) + int(has_u)
+    fig = plt.figure(figsize=(11, 5.5 + 3.2 * (rows - 1)))
+    gs = fig.add_gridspec(rows, 2, height_ratios=[1.7] + [1.0] * (rows - 1))
+    _draw_path(fig.add_subplot(gs[0, :]), plan, trace)
+    r = 1
+    if has_err:
+        _draw_errors(fig.add_subplot(gs[r, 0]), fig.add_subplot(gs[r, 1]), plan, trace)
+        r += 1
+    if has_u:
+        _draw_inputs(fig.add_subplot(gs[r, 0]), fig.add_subplot(gs[r, 1]), trace, limit_names)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+# --- readers ----------------------------------------------------------------------------------
+
+
+def _number(key: str, text: Any) -> float | int:
+    v = float(text)
+    return int(v) if key in _INT_KEYS and v.is_integer() else v
+
+
+def load_control_log(path: str | Path) -> Trace:
+    """The service's per-tick control log: JSON lines or CSV with a header, keys LOG_KEYS.
+
+    A last line cut short (the service was killed mid-write) is dropped; any other bad line
+    is an error naming the line."""
+    p = Path(path)
+    text = p.read_text()
+    out: Trace = {}
+    stripped = text.lstrip()
+    if not stripped:
+        return {k: [] for k in LOG_KEYS}
+    if stripped.startswith("{"):
+        lines = text.splitlines()
+        last = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+        rows: list[dict[str, Any]] = []
+        for i, ln in enumerate(lines):
+            if not ln.strip():
+                continue
+            try:
+                obj = json.loads(ln)
+            except json.JSONDecodeError as exc:
+                if i == last:
+                    break
+                raise ValueError(f"{p}:{i + 1}: not a JSON object: {exc.msg}") from None
+            if not isinstance(obj, dict):
+                raise ValueError(f"{p}:{i + 1}: not a JSON object")
+            rows.append(obj)
+        header = list(rows[0]) if rows else []
+    else:
+        reader = csv.DictReader(text.splitlines())
+        rows = list(reader)
+        header = [k for k in reader.fieldnames or () if k]
+        if rows and None in rows[-1].values():  # cut short: fewer fields than the header
+            rows.pop()
+    keys = [k for k in LOG_KEYS if k in header] + [k for k in header if k not in LOG_KEYS]
+    for k in keys:
+        out[k] = []
+    for n, row in enumerate(rows, start=2):
+        for k in keys:
+            v = row.get(k)
+            try:
+                out[k].append(_number(k, v) if v is not None else math.nan)
+            except (TypeError, ValueError):
+                raise ValueError(f"{p}: row {n}: {k}={v!r} is not a number") from None
+    return out
+
+
+def relative_time(trace: Trace) -> Trace:
+    """A copy with t counted from the first sample: the mission's own clock, as in the paper's
+    figures (the control log stamps the firmware's time since boot)."""
+    t = trace.get("t") or []
+    out = dict(trace)
+    if t:
+        t0 = t[0]
+        out["t"] = [v - t0 for v in t]
+    return out
+
+
+def _yaw_from_quaternion(q: Sequence[float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def trace_from_tlog(path: str | Path) -> Trace:
+    """Path (t, theta, x, y) from a .tlog; u1, u2 from the setpoints the service sent, and
+    `segment` from MISSION_ITEM_REACHED where those are in the log.
+
+    Time is the firmware's boot time (the messages' own stamps), so runs with --speedup or
+    --lockstep plot against simulated time, relative to the first pose sample. ODOMETRY is used
+    when present (what the controller saw); else LOCAL_POSITION_NED paired with ATTITUDE.
+    Messages repeated by several senders carry the same stamp and are merged."""
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(path))
+    odom: dict[int, tuple[float, float, float]] = {}
+    lpn: dict[int, tuple[float, float]] = {}
+    att: dict[int, float] = {}
+    setp: dict[int, tuple[float, float]] = {}
+    reached: list[tuple[float, int]] = []  # (wall time, seq)
+    wall_of_ms: list[tuple[float, int]] = []  # (wall time, boot ms): to place the reached ones
+    types = ["ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED",
+             "MISSION_ITEM_REACHED"]
+    try:
+        while True:
+            m = mlog.recv_match(type=types)
+            if m is None:
+                break
+            t = m.get_type()
+            if t == "ODOMETRY" and m.frame_id == mavutil.mavlink.MAV_FRAME_LOCAL_NED:
+                ms = int(m.time_usec // 1000)
+                odom[ms] = (_yaw_from_quaternion(m.q), float(m.x), float(m.y))
+                wall_of_ms.append((m._timestamp, ms))
+            elif t == "LOCAL_POSITION_NED":
+                lpn[int(m.time_boot_ms)] = (float(m.x), float(m.y))
+                wall_of_ms.append((m._timestamp, int(m.time_boot_ms)))
+            elif t == "ATTITUDE":
+                att[int(m.time_boot_ms)] = float(m.yaw)
+            elif t == "SET_POSITION_TARGET_LOCAL_NED":
+                setp[int(m.time_boot_ms)] = (float(m.yaw_rate), float(m.vx))
+            elif t == "MISSION_ITEM_REACHED":
+                reached.append((m._timestamp, int(m.seq)))
+    finally:
+        mlog.close()
+
+    samples = sorted(odom.items()) if odom else _pair_with_attitude(lpn, att)
+    tr: Trace = {"t": [], "theta": [], "x": [], "y": []}
+    if not samples:
+        return tr
+    t0 = samples[0][0]
+    for ms, (th, x, y) in samples:
+        tr["t"].append((ms - t0) * 1e-3)
+        tr["theta"].append(th)
+        tr["x"].append(x)
+        tr["y"].append(y)
+    if setp:  # the command answering each sample; 0 where none was sent (not armed)
+        tr["u1"] = [setp.get(ms, (0.0, 0.0))[0] for ms, _ in samples]
+        tr["u2"] = [setp.get(ms, (0.0, 0.0))[1] for ms, _ in samples]
+    if reached:
+        tr["segment"] = _segments_from_reached(samples, reached, sorted(wall_of_ms))
+    return tr
+
+
+def _pair_with_attitude(lpn: dict[int, tuple[float, float]], att: dict[int, float],
+                        max_gap_ms: int = 200) -> list[tuple[int, tuple[float, float, float]]]:
+    """Each position with the nearest-in-time yaw. A firmware need not stamp the two messages
+    alike (ArduPilot doesn't); vfo-sim does, and then the pairing is exact."""
+    import bisect
+
+    att_ms = sorted(att)
+    out = []
+    for ms, (x, y) in sorted(lpn.items()):
+        k = bisect.bisect_left(att_ms, ms)
+        near = [a for a in att_ms[max(0, k - 1):k + 1] if abs(a - ms) <= max_gap_ms]
+        if near:
+            a = min(near, key=lambda a: abs(a - ms))
+            out.append((ms, (att[a], x, y)))
+    return out
+
+
+def _segments_from_reached(samples: list[tuple[int, Any]], reached: list[tuple[float, int]],
+                           wall_of_ms: list[tuple[float, int]]) -> list[int]:
+    """Active way-point index per sample: 1 + the number of distinct way-points reached so far.
+    A reached report carries wall time only; it is placed at the latest pose stamp seen by
+    then. Duplicates (one copy per ground-station link) count once."""
+    import bisect
+
+    walls = [w for w, _ in wall_of_ms]
+    switch_ms: list[int] = []
+    seen: set[int] = set()
+    for wall, seq in sorted(reached):
+        if seq in seen:
+            continue
+        seen.add(seq)
+        k = bisect.bisect_right(walls, wall) - 1
+        switch_ms.append(wall_of_ms[k][1] if k >= 0 else -1)
+    switch_ms.sort()
+    return [1 + bisect.bisect_right(switch_ms, ms) for ms, _ in samples]
