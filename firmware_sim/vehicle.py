@@ -24,6 +24,7 @@ from firmware_sim import telemetry as tm
 from firmware_sim.plant import Plant
 from firmware_sim.sensor import OdometrySensor, Sample
 from firmware_sim.streams import DATA_STREAMS, ODOMETRY, Streams
+from vfo_rt.mission_protocol import MissionServer
 
 MODES = frozenset(tm.MODE_NAMES)
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks
@@ -91,6 +92,10 @@ class Vehicle:
         self.ignored_setpoints = 0
         self._last_text_ms: dict[str, int] = {}
         self._timeout_ms = round(cfg.guided_timeout_s * 1000.0)
+        # Like an autopilot, it stores whatever mission a ground station uploads (it never flies
+        # one: the controller service does), so mission tools work against it too.
+        self.missions = MissionServer(cfg.sysid, cfg.compid, lambda items: None,
+                                      lambda items, plan: None)
 
     # -- clock ------------------------------------------------------------------------------
 
@@ -113,6 +118,7 @@ class Vehicle:
         u1, u2 = self.command
         self.plant.step(u1, u2, dt_ms / 1000.0)
         self.now_ms += dt_ms
+        out.extend(o.msg for o in self.missions.poll(self.now_ms / 1000.0))
         out.extend(self._tick())
         return out
 
@@ -193,7 +199,10 @@ class Vehicle:
 
     def handle(self, msg) -> list:
         """React to one decoded message at the current sim time."""
-        match msg.get_type():
+        kind = msg.get_type()
+        if kind.startswith("MISSION_"):
+            return [o.msg for o in self.missions.handle(msg, self.now_ms / 1000.0)]
+        match kind:
             case "COMMAND_LONG" if self._for_me(msg):
                 p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6)
                 return self._command(msg, msg.command, p)
