@@ -84,6 +84,16 @@ def test_signed_writes_work_and_replays_are_refused():
     assert refused_count(svc) == 1
 
 
+def test_forged_future_timestamp_cannot_lock_out_the_station():
+    svc, gcs, clock = rig()
+    good = signed_encoder(KEY)
+    forger = signed_encoder(bytes(32))  # wrong key, same link id, clock far ahead
+    forger.signing.timestamp = good.signing.timestamp + 10**9
+    run(svc, gcs, clock, [param_set(forger, 0.2)])
+    run(svc, gcs, clock, [param_set(good, 0.3)])
+    assert svc.params.get("WP_SPEED") == pytest.approx(0.3)
+
+
 def test_telemetry_and_read_requests_flow_unsigned():
     svc, gcs, clock = rig()
     unsigned = encoder(255, 190)

@@ -87,6 +87,28 @@ def _allow_unsigned(_mav: Any, msg_id: int) -> bool:
     return msg_id in UNSIGNED_OK
 
 
+def _check_signature_first(self: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's check, reordered: verify the signature BEFORE the time stamp is recorded.
+    pymavlink records a stream's time stamp first, so one forged frame with a far-future time
+    stamp would make the genuine sender's next frames look like replays."""
+    signing = self.signing
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if digest != bytes(msgbuf[-6:]):
+        return False
+    link_id = msgbuf[-13]
+    t = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+    key = (link_id, src_system, src_component)
+    last = signing.stream_timestamps.get(key)
+    if last is not None:
+        if t <= last:
+            return False  # a replay, or out of order
+    elif t + 6_000_000 < signing.timestamp:  # a new stream more than a minute behind us
+        return False
+    signing.stream_timestamps[key] = t
+    signing.timestamp = max(signing.timestamp, t)
+    return True
+
+
 def make_signing(key: bytes, link_id: int) -> Any:
     if len(key) != KEY_LEN:
         raise SigningKeyError(f"a signing key is {KEY_LEN} bytes, got {len(key)}")
@@ -103,6 +125,9 @@ def enable_signing(svc: Service, key: bytes) -> None:
     """Sign and check every ground-station link of `svc` (not the firmware link). `key` is
     the key file's content: 32 raw bytes or 64 hex digits."""
     key = parse_key(key)
+    # Process-wide: every parser, including those a tcpin link makes per client, checks the
+    # signature before it trusts the frame's time stamp.
+    mav.MAVLink.check_signature = _check_signature_first
     for i, link in enumerate(svc.gcs):
         s = make_signing(key, i + 1)
         link.mav.signing = s  # tcpin client parsers share the link's signing state
