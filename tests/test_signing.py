@@ -139,7 +139,8 @@ def test_signing_end_to_end(tmp_path):
         signed.wait_heartbeat()
         # unsigned write: refused, no answer, value unchanged
         unsigned.conn.mav.param_set_send(1, 1, b"WP_SPEED", 0.25, mav.MAV_PARAM_TYPE_REAL32)
-        assert unsigned.arm() is None  # the command never reaches the service: no ACK
+        # the command never reaches the service: no ACK
+        assert unsigned.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout=1.5) is None
         signed.conn.mav.param_request_read_send(1, 1, b"WP_SPEED", -1)
         pv = signed.recv(["PARAM_VALUE"], 5, cond=lambda m: m.param_id == "WP_SPEED")
         assert pv.param_value == pytest.approx(0.4)
