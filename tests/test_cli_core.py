@@ -60,3 +60,12 @@ def test_coincident_waypoints_exit_2(tmp_path):
 def test_missing_file_exit_2():
     r = vfo("plan", "/nonexistent/mission.waypoints")
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_plan_and_simulate_plots(tmp_path):
+    pytest.importorskip("matplotlib")
+    plan_png, run_png = tmp_path / "plan.png", tmp_path / "run.png"
+    assert vfo("plan", "simB", "--plot", str(plan_png)).returncode == 0
+    assert vfo("simulate", "simB", "--profile", "decel", "--plot", str(run_png)).returncode == 0
+    for p in (plan_png, run_png):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
