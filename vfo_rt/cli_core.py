@@ -98,7 +98,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(json.dumps({"waypoints": rows, "predicted_duration_s": p.predicted_duration_s,
                           "kp": p.kp, "eta": p.eta}, indent=2))
     else:
-        print(f"{'wp':>3} {'seq':>4} {'x_m':>9} {'y_m':>9} {'theta_rad':>10}  {'':8} "
+        print(f"{'wp':>3} {'seq':>4} {'x_m':>9} {'y_m':>9} {'theta_rad':>10}  {'kind':8} "
               f"{'dir':>8} {'T_hat_s':>8}")
         for r in rows:
             t_hat = "-" if r["t_hat_s"] is None else f"{r['t_hat_s']:.1f}"
