@@ -3,6 +3,7 @@ pymavlink ground-station client. Every process started here is killed by `Proces
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import socket
@@ -50,24 +51,36 @@ class Processes:
                 p.stdout.close()
 
 
-def start_sim(procs: Processes, *extra: str) -> tuple[subprocess.Popen, int]:
-    """Start vfo-sim on a free TCP port; returns (process, port) once it listens."""
-    p = procs.start(["-m", "firmware_sim", "--tcp", "127.0.0.1:0", "--quiet", *extra])
+def start_sim(procs: Processes, *extra: str, port: int = 0) -> tuple[subprocess.Popen, int]:
+    """Start vfo-sim on TCP `port` (0: a free one); returns (process, port) once it listens."""
+    p = procs.start(["-m", "firmware_sim", "--tcp", f"127.0.0.1:{port}", "--quiet", *extra])
+    return p, wait_listening(p, r"listening on tcp:127\.0\.0\.1:(\d+)")
+
+
+def start_sim_serial(procs: Processes, device: str, *extra: str) -> subprocess.Popen:
+    p = procs.start(["-m", "firmware_sim", "--serial", device, "--quiet", *extra])
+    wait_listening(p, r"listening on serial:")
+    return p
+
+
+def wait_listening(p: subprocess.Popen, pattern: str) -> int:
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:
         line = p.stdout.readline()
-        m = re.search(r"listening on tcp:127\.0\.0\.1:(\d+)", line or "")
+        m = re.search(pattern, line or "")
         if m:
-            return p, int(m.group(1))
+            return int(m.group(1)) if m.groups() else 0
         if p.poll() is not None:
             break
     raise RuntimeError("vfo-sim did not start")
 
 
-def start_service(procs: Processes, vehicle_port: int, *extra: str,
+def start_service(procs: Processes, vehicle: int | str, *extra: str,
                   gcs_port: int | None = None) -> tuple[subprocess.Popen, int]:
+    """`vehicle`: the simulator's TCP port, or a link URL (e.g. a serial device path)."""
     gcs_port = gcs_port or free_port()
-    p = procs.start(["-m", "vfo_rt.cli", "run", "--vehicle", f"tcp:127.0.0.1:{vehicle_port}",
+    url = f"tcp:127.0.0.1:{vehicle}" if isinstance(vehicle, int) else vehicle
+    p = procs.start(["-m", "vfo_rt.cli", "run", "--vehicle", url,
                      "--gcs", f"udpin:127.0.0.1:{gcs_port}", *extra])
     return p, gcs_port
 
@@ -126,6 +139,11 @@ class Gcs:
         return self.recv(["PARAM_VALUE"], timeout,
                          cond=lambda m: m.param_id.rstrip("\x00") == name)
 
+    def get_param(self, name: str, timeout: float = 5.0):
+        self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+        return self.recv(["PARAM_VALUE"], timeout,
+                         cond=lambda m: m.param_id.rstrip("\x00") == name)
+
     def arm(self):
         return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
@@ -143,3 +161,17 @@ class Gcs:
             if m is not None and (hit := rx.search(m.text)):
                 return hit
         return None
+
+
+def same_mission(a, b) -> bool:
+    """Equal as the vehicle stores them (params travel as float32)."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        if (x.seq, x.frame, x.command) != (y.seq, y.frame, y.command):
+            return False
+        for f in ("param1", "param2", "param3", "param4", "x", "y", "z"):
+            u, v = getattr(x, f), getattr(y, f)
+            if not (math.isclose(u, v, rel_tol=1e-6, abs_tol=1e-6) or (math.isnan(u) and math.isnan(v))):
+                return False
+    return True

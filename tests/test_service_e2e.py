@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from dataclasses import replace
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, start_service, start_sim
+from tests.e2e import Gcs, Processes, same_mission, start_service, start_sim
 from tests.paper import tables
+from vfo_rt.mission import to_mission_item_int
 from vfo_rt.mission_client import MissionTransferError, download, upload
 from vfo_rt.mission_files import builtin_mission, read_mission_file
 
@@ -92,15 +94,32 @@ def test_refused_uploads_leave_the_mission(rig):
         assert same_mission(download(gcs.conn), good)
 
 
-def same_mission(a, b) -> bool:
-    """Equal as the vehicle stores them (params travel as float32)."""
-    if len(a) != len(b):
-        return False
-    for x, y in zip(a, b):
-        if (x.seq, x.frame, x.command) != (y.seq, y.frame, y.command):
-            return False
-        for f in ("param1", "param2", "param3", "param4", "x", "y", "z"):
-            u, v = getattr(x, f), getattr(y, f)
-            if not (u == pytest.approx(v, rel=1e-6, abs=1e-6) or (math.isnan(u) and math.isnan(v))):
-                return False
-    return True
+
+def test_upload_that_stops_half_way_times_out_and_changes_nothing(rig):
+    gcs = rig
+    good = read_mission_file(builtin_mission("simA"))
+    upload(gcs.conn, good)
+    other = [replace(it, x=it.x + 0.5) for it in good]
+    c = gcs.conn
+    c.mav.mission_count_send(1, 1, len(other), mav.MAV_MISSION_TYPE_MISSION)
+    sent = 0
+    t0 = time.monotonic()
+    while sent < 3:  # answer the first three requests, then go silent
+        req = gcs.recv(["MISSION_REQUEST_INT"], 2)
+        assert req is not None and req.seq == sent
+        c.mav.send(to_mission_item_int(other[sent], 1, 1))
+        sent += 1
+    requests = 0
+    ack = None
+    while ack is None and time.monotonic() - t0 < 5:
+        m = gcs.recv(["MISSION_REQUEST_INT", "MISSION_ACK"], 5)
+        if m is not None and m.get_type() == "MISSION_ACK":
+            ack = m
+        elif m is not None:
+            assert m.seq == 3  # it keeps asking for the item it misses
+            requests += 1
+    assert ack is not None and ack.type == mav.MAV_MISSION_OPERATION_CANCELLED
+    assert 1 <= requests <= 6  # retries per the mission protocol, then it gives up
+    assert time.monotonic() - t0 < 3.0
+    assert gcs.wait_text(r"timed out", 2)
+    assert same_mission(download(gcs.conn), good)

@@ -27,7 +27,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gcs", action="append", metavar="URL",
                    help="ground-station link, repeatable; default udpout:127.0.0.1:14550")
     p.add_argument("--baud", type=int, default=115200, help="serial baud rate (115200)")
-    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (SYSID_THISMAV)")
+    p.add_argument("--sysid", type=int, default=None,
+                   help="MAVLink system id (default: the stored SYSID_THISMAV parameter, else 1)")
     p.add_argument("--rate-hz", type=float, default=None,
                    help="control rate, 10..500 Hz (default: VFO_RATE_HZ parameter, 50)")
     p.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
@@ -47,6 +48,21 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
 
 
+def _stored_sysid(state_dir: Path | None) -> int | None:
+    """SYSID_THISMAV as persisted (it takes effect at the next start), validated."""
+    if state_dir is None or not state_dir.is_dir():
+        return None
+    from vfo_rt.params import ParamStore
+    from vfo_rt.state_store import StateStore
+
+    saved = StateStore(state_dir).load("params")
+    if not isinstance(saved, dict) or "SYSID_THISMAV" not in saved:
+        return None
+    store = ParamStore()
+    store.load({"SYSID_THISMAV": saved["SYSID_THISMAV"]})
+    return int(store.get("SYSID_THISMAV"))
+
+
 def build_service(args: argparse.Namespace) -> Service:
     from vfo_rt.links import open_link
     from vfo_rt.service import COMPANION_COMPID, Service, ServiceConfig
@@ -57,7 +73,9 @@ def build_service(args: argparse.Namespace) -> Service:
     allow = None
     if args.gcs_allow:
         allow = frozenset(int(s) for s in args.gcs_allow.split(",") if s.strip())
-    sysid = args.sysid or 1
+    if args.sysid is not None and not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid must be in 1..255, got {args.sysid}")
+    sysid = args.sysid or _stored_sysid(state_dir) or 1
     cfg = ServiceConfig(sysid=sysid, rate_hz=args.rate_hz, clock=args.clock, state_dir=state_dir,
                         gcs_allow=allow, control_log=args.control_log)
     vehicle = open_link(args.vehicle, source_system=sysid, source_component=COMPANION_COMPID,

@@ -46,6 +46,7 @@ class CommandServer:
             c.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             c.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
+            c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated, still sent by some GCSes
         }
         self.refused = 0
 
@@ -110,12 +111,17 @@ class CommandServer:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, peer)
         return r, "", replies
 
+    def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
+        r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
+        return r, "" if r == mav.MAV_RESULT_ACCEPTED else "home position not known", replies
+
     def _set_interval(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, why = self.control.set_message_interval(_int(msg.param1), float(msg.param2))
         return r, why, []
 
     def _set_mode_msg(self, msg: Any) -> list[Outgoing]:
-        # SET_MODE has no ACK of its own; ArduPilot answers it with a COMMAND_ACK for 11.
+        # SET_MODE has no ACK of its own; ArduPilot answers it with a COMMAND_ACK whose
+        # command is the message id, 11 (not MAV_CMD_DO_SET_MODE): so do we.
         if int(msg.target_system) != self.sysid:
             return []
         peer = source_of(msg)
@@ -124,7 +130,7 @@ class CommandServer:
         else:
             r, why = self.control.set_mode(int(msg.custom_mode))
         out = [Outgoing(mav.MAVLink_command_ack_message(
-            mav.MAV_CMD_DO_SET_MODE, r, 0, 0, peer[0], peer[1]), peer)]
+            mav.MAVLINK_MSG_ID_SET_MODE, r, 0, 0, peer[0], peer[1]), peer)]
         if r != mav.MAV_RESULT_ACCEPTED and why:
             out += statustext(mav.MAV_SEVERITY_WARNING, why, peer)
         return out

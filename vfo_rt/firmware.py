@@ -1,9 +1,14 @@
 """The firmware side of the service, sans-IO: odometry in, setpoints and upkeep out.
 
 Reads ODOMETRY (local NED) or LOCAL_POSITION_NED + ATTITUDE, whichever the firmware sends;
-tracks the firmware's mode and armed state from its HEARTBEAT; asks for the streams it needs;
-and drives the firmware toward the state the service wants (GUIDED + armed while driving)
-with bounded retries. Paper (x, y, theta) = NED (north, east, yaw).
+tracks the firmware's mode and armed state from its HEARTBEAT and COMMAND_ACKs; asks for the
+streams it needs; and moves the firmware to the state the service wants (GUIDED + armed while
+the service is armed, HOLD + disarmed otherwise) with bounded retries.
+
+It commands that state only until the firmware reaches it. If the firmware leaves it later by
+itself (pilot, failsafe, reboot) this side does not fight back: it reports an event in
+`events` and the service decides (it disarms, or stops driving). Paper (x, y, theta) = NED
+(north, east, yaw).
 """
 
 from __future__ import annotations
@@ -17,6 +22,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 ROVER_HOLD, ROVER_GUIDED = 4, 15
 SETPOINT_TYPE_MASK = 0x05E7  # ArduPilot Rover "velocity + yaw rate": vx, vy, yaw_rate used
 COMMAND_RETRY_S = 0.5
+ENGAGE_TRIES = 6  # arm/GUIDED attempts (3 s) before giving up; disarm/HOLD retries forever
+
+# Events for the service (FirmwareSide.events).
+EV_RESTARTED = "restarted"  # the firmware's clock went backwards: it rebooted
+EV_DISARMED = "disarmed"  # it disarmed by itself after having armed for us
+EV_LEFT_GUIDED = "left_guided"  # it left GUIDED by itself while armed for us
+EV_ENGAGE_FAILED = "engage_failed"  # it refused, or never confirmed, arm/GUIDED
+EV_ORIGIN = "origin"  # its local origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) is new or changed
+EV_ODOMETRY = "odometry"  # first ODOMETRY after a stream request: LPN/ATTITUDE can slow down
 
 
 @dataclass(slots=True)
@@ -42,6 +56,7 @@ class FirmwareSide:
         self.odom: Odometry | None = None
         self.odom_seq = 0  # counts new samples
         self.uses_odometry_msg = False
+        self._odometry_announced = False
         self._lpn: Any = None
         self._att: Any = None
         self.fw_mode: int | None = None
@@ -50,8 +65,13 @@ class FirmwareSide:
         self.origin_latlon: tuple[float, float] | None = None
         self.global_pos: Any = None
         self.want_armed = False
+        self.want_mode: int | None = None  # None: don't command the mode
+        self.confirmed = True  # the firmware is in the wanted state (nothing to retry)
+        self._tries = 0
         self._next_cmd_wall = 0.0
+        self.restarts = 0
         self.statustexts: list[str] = []  # firmware STATUSTEXTs to relay to ground stations
+        self.events: list[str] = []  # EV_* for the service; it clears the list
 
     # ---- input -------------------------------------------------------------------------
     def handle(self, msg: Any, wall_s: float) -> bool:
@@ -60,9 +80,12 @@ class FirmwareSide:
             return False
         t = msg.get_type()
         if t == "ODOMETRY":
-            if msg.frame_id not in (mav.MAV_FRAME_LOCAL_NED,):
+            if msg.frame_id != mav.MAV_FRAME_LOCAL_NED:
                 return False  # other frames don't share the NED axes; LPN + ATTITUDE instead
             self.uses_odometry_msg = True
+            if not self._odometry_announced:
+                self._odometry_announced = True
+                self.events.append(EV_ODOMETRY)
             return self._sample(msg.time_usec // 1000, msg.time_usec * 1e-6,
                                 yaw_from_quaternion(msg.q), msg.x, msg.y, wall_s)
         if t == "LOCAL_POSITION_NED":
@@ -76,15 +99,23 @@ class FirmwareSide:
                 self.fw_mode = int(msg.custom_mode)
                 self.fw_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.last_heartbeat_wall = wall_s
+                self._check_drift()
+        elif t == "COMMAND_ACK":
+            self.handle_ack(msg)
         elif t == "GPS_GLOBAL_ORIGIN":
-            self.origin_latlon = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+            self._set_origin(msg.latitude * 1e-7, msg.longitude * 1e-7)
         elif t == "HOME_POSITION" and self.origin_latlon is None:
-            self.origin_latlon = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+            self._set_origin(msg.latitude * 1e-7, msg.longitude * 1e-7)
         elif t == "GLOBAL_POSITION_INT":
             self.global_pos = msg
         elif t == "STATUSTEXT" and len(self.statustexts) < 16:
             self.statustexts.append(str(msg.text))
         return False
+
+    def _set_origin(self, lat: float, lon: float) -> None:
+        if self.origin_latlon != (lat, lon):
+            self.origin_latlon = (lat, lon)
+            self.events.append(EV_ORIGIN)
 
     def _pair(self, wall_s: float) -> bool:
         if self.uses_odometry_msg or self._lpn is None or self._att is None:
@@ -98,12 +129,89 @@ class FirmwareSide:
     def _sample(self, t_ms: int, t_s: float, yaw: float, x: float, y: float, wall_s: float) -> bool:
         if not (math.isfinite(yaw) and math.isfinite(x) and math.isfinite(y)):
             return False
-        if self.odom is not None and t_ms < self.odom.time_boot_ms:
-            # Time went backwards: the firmware restarted. Take the new time base.
-            pass
+        if self.odom is not None and t_ms <= self.odom.time_boot_ms:
+            if t_ms == self.odom.time_boot_ms:
+                return False  # the same instant again (e.g. LPN + ATTITUDE after ODOMETRY)
+            # Time went backwards: the firmware rebooted. Take the new time base; the service
+            # disarms, since a controller state from before means nothing now.
+            self.restarts += 1
+            self.events.append(EV_RESTARTED)
         self.odom = Odometry(t_s, yaw, x, y, wall_s, int(t_ms))
         self.odom_seq += 1
         return True
+
+    def handle_ack(self, msg: Any) -> None:
+        """Believe an accepted arm/mode command before the next heartbeat confirms it; a refused
+        arm/GUIDED ends the attempt at once (retrying a refusal only delays telling the pilot)."""
+        if msg.command not in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE):
+            return
+        if msg.result == mav.MAV_RESULT_ACCEPTED:
+            if msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.fw_armed = self.want_armed
+            elif self.want_mode is not None:
+                self.fw_mode = self.want_mode
+            if not self.confirmed and self._satisfied():
+                self.confirmed = True
+        elif (msg.result in (mav.MAV_RESULT_DENIED, mav.MAV_RESULT_FAILED,
+                             mav.MAV_RESULT_UNSUPPORTED)
+              and self.want_armed and not self.confirmed):
+            self._give_up()
+
+    # ---- wanted state ------------------------------------------------------------------
+    def _satisfied(self) -> bool:
+        return self.fw_armed == self.want_armed and (
+            self.want_mode is None or self.fw_mode == self.want_mode)
+
+    def _check_drift(self) -> None:
+        """After a heartbeat: confirm, or notice the firmware left the state it had reached."""
+        if self._satisfied():
+            self.confirmed = True
+            return
+        if not self.confirmed or not self.want_armed:
+            return  # still being commanded (upkeep retries) / disarmed: nothing to fight for
+        self.confirmed = True  # nothing to retry: the service is told and decides
+        if not self.fw_armed:
+            self.want_armed, self.want_mode = False, None
+            self.events.append(EV_DISARMED)
+        else:
+            self.want_mode = None
+            self.events.append(EV_LEFT_GUIDED)
+
+    def _give_up(self) -> None:
+        self.want_armed, self.want_mode = False, None
+        self.confirmed = True
+        self.events.append(EV_ENGAGE_FAILED)
+
+    def engage(self, armed: bool, wall_s: float) -> list[Any]:
+        """The service armed (GUIDED + armed wanted) or disarmed (HOLD + disarmed): the commands
+        to send now; upkeep() repeats them until the firmware is there."""
+        self.want_armed = armed
+        self.want_mode = ROVER_GUIDED if armed else ROVER_HOLD
+        self.confirmed = False
+        self._tries = 0
+        self._next_cmd_wall = wall_s + COMMAND_RETRY_S
+        # Send both whatever we believe: a belief from a stale heartbeat costs one command.
+        return [self.set_mode_cmd(self.want_mode),
+                self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1 if armed else 0)]
+
+    def upkeep(self, wall_s: float) -> list[Any]:
+        """Commands that move the firmware toward the wanted state, at most every 0.5 s."""
+        if self.confirmed or wall_s < self._next_cmd_wall:
+            return []
+        if self._satisfied() and self.fw_mode is not None:
+            self.confirmed = True
+            return []
+        self._tries += 1
+        if self.want_armed and self._tries >= ENGAGE_TRIES:
+            self._give_up()
+            return []
+        self._next_cmd_wall = wall_s + COMMAND_RETRY_S
+        out = []
+        if self.want_mode is not None and self.fw_mode != self.want_mode:
+            out.append(self.set_mode_cmd(self.want_mode))
+        if self.fw_armed != self.want_armed or self.fw_mode is None:
+            out.append(self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1 if self.want_armed else 0))
+        return out
 
     # ---- output ------------------------------------------------------------------------
     def setpoint(self, u1_radps: float, u2_mps: float, time_boot_ms: int) -> Any:
@@ -114,6 +222,8 @@ class FirmwareSide:
 
     def stream_requests(self, rate_hz: float) -> list[Any]:
         """Ask for odometry at the loop rate (both forms: the firmware sends what it has)."""
+        self._odometry_announced = False  # a rebooted firmware may not have ODOMETRY
+        self.uses_odometry_msg = False
         us = 1e6 / rate_hz
         out = []
         for msg_id, interval in (
@@ -126,46 +236,16 @@ class FirmwareSide:
         out.append(self._command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
         return out
 
+    def slow_pose_streams(self) -> list[Any]:
+        """ODOMETRY arrives, so LPN + ATTITUDE at the loop rate would only load the link:
+        back to the firmware's default intervals (0 = default)."""
+        return [self._command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0)
+                for msg_id in (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE)]
+
     def companion_heartbeat(self) -> Any:
         return mav.MAVLink_heartbeat_message(
             mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
         )
-
-    def upkeep(self, wall_s: float) -> list[Any]:
-        """Commands that move the firmware toward the wanted state, at most every 0.5 s."""
-        if wall_s < self._next_cmd_wall or self.fw_mode is None:
-            return []
-        out = []
-        if self.want_armed:
-            if self.fw_mode != ROVER_GUIDED:
-                out.append(self.set_mode_cmd(ROVER_GUIDED))
-            if not self.fw_armed:
-                out.append(self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
-        elif self.fw_armed:
-            out.append(self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0))
-        if out:
-            self._next_cmd_wall = wall_s + COMMAND_RETRY_S
-        return out
-
-    def engage(self, armed: bool, wall_s: float) -> list[Any]:
-        """The operator armed or disarmed: act at once, then keep at it in upkeep()."""
-        self.want_armed = armed
-        self._next_cmd_wall = 0.0
-        if self.fw_mode is None:  # no heartbeat yet: send anyway, the firmware may still listen
-            self.fw_mode = -1
-        out = self.upkeep(wall_s)
-        if not armed:
-            out.insert(0, self.set_mode_cmd(ROVER_HOLD))
-        return out
-
-    def handle_ack(self, msg: Any) -> None:
-        """Believe an accepted arm/mode command before the next heartbeat confirms it."""
-        if msg.result != mav.MAV_RESULT_ACCEPTED:
-            return
-        if msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            self.fw_armed = self.want_armed
-        elif msg.command == mav.MAV_CMD_DO_SET_MODE:
-            self.fw_mode = ROVER_GUIDED if self.want_armed else ROVER_HOLD
 
     def set_mode_cmd(self, mode: int) -> Any:
         return self._command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)

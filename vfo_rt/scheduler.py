@@ -37,6 +37,7 @@ SCHEDULE: tuple[Task, ...] = (
 class _Entry:
     task: Task
     fn: Callable[[float, float], None]
+    period_s: float = 0.0
     next_s: float = 0.0
     runs: int = 0
     overruns: int = 0
@@ -49,7 +50,8 @@ class Scheduler:
 
     @classmethod
     def bind(cls, owner: object, table: tuple[Task, ...] = SCHEDULE) -> Scheduler:
-        return cls([_Entry(t, getattr(owner, f"job_{t.name}")) for t in table])
+        return cls([_Entry(t, getattr(owner, f"job_{t.name}"),
+                           1.0 / t.rate_hz if t.rate_hz > 0.0 else 0.0) for t in table])
 
     def run(self, loop_s: float, wall_s: float, loop_jobs: bool = True) -> None:
         """Run every job that is due; fn(loop_s, wall_s). loop_jobs=False runs only the
@@ -60,9 +62,11 @@ class Scheduler:
                 continue
             now = loop_s if t.clock == LOOP else wall_s
             if t.rate_hz > 0.0:
+                period = e.period_s
                 if now < e.next_s:
-                    continue
-                period = 1.0 / t.rate_hz
+                    if e.next_s - now <= period:
+                        continue
+                    e.next_s = 0.0  # the clock went back (firmware reboot): start over
                 # Stay on the grid, but never queue catch-up runs after a stall.
                 e.next_s = e.next_s + period if e.next_s else now + period
                 if e.next_s <= now:

@@ -4,13 +4,20 @@ Toward ground stations it is the rover (sys 1, comp 1, ArduPilot autopilot type,
 numbers); toward the firmware it is an onboard computer (comp 191) sending velocity setpoints.
 The protocol cores (mission, parameters, commands, firmware side) are sans-IO; this module
 glues them to the links, the clock and the scheduler table.
+
+Driving state: `ctl` follows the active mission; `_ctl_live` says it has been stepped since its
+last reset, so AUTO after HOLD (or after an odometry gap) resumes where it was instead of
+starting over. Arming puts the firmware in GUIDED and arms it; disarming (by the operator, or
+because the firmware disarmed, rebooted or dropped its link) puts it in HOLD and disarms it.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -19,6 +26,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt import firmware as fwe
 from vfo_rt.clock import Clock, Deadlines, LoopStats, WallClock
 from vfo_rt.commands import CommandServer, Result
 from vfo_rt.controller import LIMIT_NONE, ControllerConfig, Limits, VfoController
@@ -55,6 +63,12 @@ DEFAULT_STREAMS: dict[int, float] = {
     mav.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
 }
 MIN_STREAM_INTERVAL_S = 0.002
+STATS_REFRESH_S = 1.0  # the percentiles cost ~1 ms over the full window: not every tick
+# NAMED_VALUE_FLOAT names streamed on request (times in ms, LOOP_OVR a count).
+NAMED_VALUES = ("LOOP_P99", "TICK_P99", "LOOP_OVR", "ODOM_AGE")
+ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS"})  # change -> re-plan
+CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
+                               "VFO_WMAX", "VFO_VMAX", "VFO_TRACK_W", "VFO_WHEEL_MAX"})
 
 
 @dataclass
@@ -83,6 +97,45 @@ class Counters:
     extra: dict[str, int] = field(default_factory=dict)
 
 
+class _Saver:
+    """Writes state off the control thread: a save fsyncs, which takes tens of ms on an SD
+    card. The newest value per name wins; close() writes what is still pending."""
+
+    def __init__(self, store: StateStore) -> None:
+        self.store = store
+        self._pending: dict[str, Any] = {}
+        self._cv = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="vfo-rt-state", daemon=True)
+        self._thread.start()
+
+    def save(self, name: str, obj: Any) -> None:
+        """`obj` must not change afterwards (pass a snapshot)."""
+        with self._cv:
+            self._pending[name] = obj
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._closing:
+                    self._cv.wait()
+                if not self._pending:
+                    return
+                batch, self._pending = self._pending, {}
+            for name, obj in batch.items():
+                try:
+                    self.store.save(name, obj)
+                except Exception:  # a full disk must not stop the vehicle
+                    log.exception("saving %s failed", name)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
+
+
 class Service:
     """The service's state and reactions; run() drives it, tests may call tick() directly."""
 
@@ -103,6 +156,7 @@ class Service:
         self.params = ParamStore()
         self.store = StateStore(config.state_dir) if config.state_dir else None
         self._load_params()
+        self._saver = _Saver(self.store) if self.store is not None else None
         self.rate_hz = float(config.rate_hz or self.params.get("VFO_RATE_HZ"))
         self.sysid = config.sysid
         self.fw = FirmwareSide(self.sysid, config.fw_sysid, config.fw_compid)
@@ -115,19 +169,31 @@ class Service:
         self.ctl: VfoController | None = None
         self.mode = MODE_HOLD
         self.armed = False
-        self.driving_started = False
         self.mission_done = False
         self.odom_lost = False
+        self._ctl_live = False  # ctl stepped since its last reset: resume, don't restart
+        self._fresh_ctl = False  # firmware rebooted/reconnected: the next start resets ctl
+        self._announce: str | None = None  # STATUSTEXT for the first driving tick
+        self._pending_current: int | None = None  # MISSION_CURRENT to set after an upload
+        self._mission_dirty = False
+        self._saved_origin: tuple[float, float] | None = None
+        self._answer_always = config.clock == "vehicle"  # lockstep waits for every answer
+        self._odom_tmo = float(self.params.get("VFO_ODOM_TMO"))
         self._outbox: list[Outgoing] = []
         self._peer_link: dict[Peer, Link] = {}
         self._gcs_seen_wall: float | None = None
         self._gcs_lost = False
+        self._veh_connected = False
+        self._veh_ever_connected = False
+        self._builders = self._make_builders()
         self._streams = dict(DEFAULT_STREAMS)
         self._stream_next: dict[int, float] = {}
         self._last_u = (0.0, 0.0)
-        self._last_odom_seq = 0
+        self._stepped_seq = -1
         self._reported_passes = 0
         self.stats = LoopStats(1.0 / self.rate_hz)
+        self._stats_cache: dict[str, Any] = {}
+        self._stats_at = -math.inf
         self.odom_age: deque[float] = deque(maxlen=65536)  # sample arrival -> setpoint, s
         self._cpu_mark = (time.monotonic(), time.process_time())
         self.cpu_share = 0.0
@@ -147,6 +213,10 @@ class Service:
             for problem in self.params.load(saved):
                 log.warning("stored parameters: %s", problem)
 
+    def _persist(self, name: str, obj: Any) -> None:
+        if self._saver is not None:
+            self._saver.save(name, obj)
+
     def _restore_mission(self) -> None:
         if self.store is None:
             return
@@ -154,19 +224,23 @@ class Service:
         if not isinstance(saved, dict):
             return
         try:
+            origin = saved.get("origin")
+            self._saved_origin = (float(origin[0]), float(origin[1])) if origin else None
             items = [MissionItem(**d) for d in saved.get("items", [])]
+            current = int(saved.get("current", 0))
             route = self._validate_mission(items)
-        except (TypeError, MissionRejected) as exc:
+        except (TypeError, ValueError, IndexError, MissionRejected) as exc:
             log.warning("stored mission not restored: %s", exc)
             return
-        self.missions.restore(items, int(saved.get("current", 0)))
-        self._install_route(route)
-        log.info("restored mission: %d way-points (mode HOLD, disarmed)", route.n_waypoints)
+        self.missions.restore(items, current)
+        if route.plan is not None:
+            self._install_route(route, route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
+            log.info("restored mission: %d way-points (mode HOLD, disarmed)", route.n_waypoints)
 
     def _save_mission(self) -> None:
-        if self.store is not None:
-            self.store.save("mission", {"items": [asdict(i) for i in self.missions.mission],
-                                        "current": self.missions.current_seq})
+        self._persist("mission", {"items": [asdict(i) for i in self.missions.mission],
+                                  "current": self.missions.current_seq,
+                                  "origin": self.fw.origin_latlon or self._saved_origin})
 
     # ---- mission -----------------------------------------------------------------------
     def _route_settings(self) -> RouteSettings:
@@ -187,44 +261,86 @@ class Service:
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:
         start = (self.fw.odom.x_m, self.fw.odom.y_m) if self.fw.odom else None
+        # Before the firmware tells its origin, the one the mission was planned with stands in.
+        origin = self.fw.origin_latlon or self._saved_origin
         try:
-            return build_route(items, self._route_settings(), self.fw.origin_latlon, start)
+            return build_route(items, self._route_settings(), origin, start)
         except RouteError as exc:
             raise MissionRejected(exc.result, exc.message, exc.seq) from exc
 
+    def _continuing(self) -> bool:
+        """Is a mission under way (driving, or paused in HOLD / by an odometry gap)?"""
+        return self.ctl is not None and self._ctl_live and not self.mission_done
+
     def _replace_mission(self, items: list[MissionItem], route: Route) -> None:
-        """A complete, accepted upload: swap atomically; driving continues toward the current
-        item of the new mission."""
-        self._install_route(route)
-        self._save_after_replace = True
+        """A complete, accepted upload: swap atomically. Under way, driving continues toward
+        the current item of the new mission (the first way-point at or after the current seq,
+        else its last way-point); otherwise the new mission starts from its first way-point."""
+        seg = 1
+        if route.plan is not None and self._continuing():
+            seg = route.segment_of_seq(max(self.missions.current_seq, 1)) or route.plan.n
+        self._install_route(route, seg, keep=self._continuing())
+        if route.plan is not None:
+            # The mission server makes item 1 current after this callback; put ours back then.
+            self._pending_current = route.plan.waypoints[seg - 1].seq
+        self._mission_dirty = True
         n = route.n_waypoints
         d = route.plan.predicted_duration_s if route.plan else None
         text = f"Mission: {n} WP" + (f", predicted {d:.1f} s" if d is not None else "")
         self._outbox += statustext(SEV_INFO, text)
 
-    def _install_route(self, route: Route) -> None:
-        self.route = route
+    def _install_route(self, route: Route, segment: int = 1, keep: bool = False) -> None:
+        """Make `route` active at way-point `segment`; keep=True carries the controller's
+        driving state over (time, unwrapped yaw, way-points passed)."""
         if route.plan is None:
-            self.ctl = None
-            self._stop_driving("mission cleared")
+            self._clear_mission()
+            self.route = route
             return
-        cur = route.segment_of_seq(max(self.missions.current_seq, 1)) or 1
-        if self.ctl is not None and self.driving_started and not self.mission_done:
-            self.ctl.replace_plan(route.plan, cur)
+        if keep and self.ctl is not None:
+            self.ctl.replace_plan(route.plan, segment)
         else:
-            self.ctl = VfoController(route.plan, self._controller_config())
-            self.ctl.reset(cur)
-            self.driving_started = False
+            ctl = VfoController(route.plan, self._controller_config())  # may raise: before any change
+            ctl.reset(segment)
+            self.ctl = ctl
+            self._ctl_live = False
+            self.mission_done = False
+        self.route = route
         self._reported_passes = len(self.ctl.status.passed)
 
     def _clear_mission(self) -> None:
+        self._stop_driving("mission cleared")
         self.route = None
         self.ctl = None
-        self._stop_driving("mission cleared")
-        self._save_after_replace = True
+        self._ctl_live = False
+        self.mission_done = False
+        self._mission_dirty = True
+
+    def _replan(self, why: str) -> None:
+        """Plan the active mission again (gains, speed, radius or origin changed)."""
+        if self.route is None or self.route.plan is None:
+            return
+        try:
+            route = self._validate_mission(list(self.route.items))
+        except MissionRejected as exc:
+            self._outbox += statustext(SEV_WARN, f"Re-plan failed: {exc.describe()}")
+            return
+        keep = self._continuing()
+        seg = self.ctl.status.segment if keep and self.ctl else (
+            route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
+        self._install_route(route, seg, keep=keep)
+        self._outbox += statustext(SEV_INFO, f"Re-planned after {why}")
 
     def _on_set_current_msg(self, seq: int) -> bool:
         return self.set_mission_current(seq)[0] == ACCEPTED
+
+    def _set_current(self, seq: int) -> None:
+        """Record way-point `seq` as current and tell the ground stations."""
+        self.missions.set_current(seq)
+        self._outbox.append(Outgoing(self._mission_current(), None))
+
+    def _wp_seq(self, segment: int) -> int:
+        assert self.route is not None and self.route.plan is not None
+        return self.route.plan.waypoints[segment - 1].seq
 
     # ---- VehicleControl (used by CommandServer) -----------------------------------------
     def arm(self, force: bool) -> Result:
@@ -241,12 +357,23 @@ class Service:
         return ACCEPTED, ""
 
     def disarm(self, force: bool) -> Result:
-        if self.armed:
-            self.armed = False
-            self._stop_driving("disarmed")
-            self._send_vehicle(self.fw.engage(False, self.wall.now()))
+        was = self.armed
+        self._disarm()
+        if was:
             self._outbox += statustext(SEV_INFO, "Disarmed")
         return ACCEPTED, ""
+
+    def _disarm(self, why: str | None = None) -> None:
+        """Stop, then HOLD + disarm the firmware; also when we think it is disarmed already
+        (an explicit disarm must reach a firmware a previous run left armed)."""
+        if self.armed and why is not None:
+            self._outbox += statustext(SEV_WARN, f"Disarmed: {why}")
+        self.armed = False
+        self._stop_driving("disarmed", quiet=True)
+        odom = self.fw.odom
+        if odom is not None:
+            self.vehicle.send(self.fw.setpoint(0.0, 0.0, odom.time_boot_ms))
+        self._send_vehicle(self.fw.engage(False, self.wall.now()))
 
     def set_mode(self, custom_mode: int) -> Result:
         if custom_mode not in (MODE_HOLD, MODE_AUTO, MODE_GUIDED):
@@ -256,24 +383,32 @@ class Service:
                 return DENIED, "AUTO: no mission"
             if self.mode != MODE_AUTO:
                 self.mode = MODE_AUTO
-                self._begin_auto(restart=self.mission_done)
+                self._begin_auto()
+            if self.armed and self.fw.want_mode is None:
+                # The firmware left GUIDED by itself earlier; an explicit AUTO asks for it again.
+                self._send_vehicle(self.fw.engage(True, self.wall.now()))
             return ACCEPTED, ""
-        if self.mode == MODE_AUTO:
-            self._stop_driving(f"mode {MODE_NAMES[custom_mode]}")
+        self._stop_driving(MODE_NAMES[custom_mode], quiet=True)
         self.mode = custom_mode
         return ACCEPTED, ""
 
     def mission_start(self, first_seq: int) -> Result:
+        """MAV_CMD_MISSION_START: start at `first_seq` (0: the first way-point). A mission
+        already running in AUTO is left alone unless another item is named, as ArduPilot does:
+        MAVSDK sends AUTO and then MISSION_START, which must not start it a second time."""
         if self.ctl is None or self.route is None:
             return DENIED, "Mission start: no mission"
         if not self.armed:
             return DENIED, "Mission start: not armed"
+        if (self.mode == MODE_AUTO and not self.mission_done
+                and first_seq in (0, self.missions.current_seq)):
+            return ACCEPTED, ""
         seg = self.route.segment_of_seq(max(first_seq, 1))
         if seg is None:
             return DENIED, f"Mission start: no way-point at or after item {first_seq}"
-        self._set_segment(seg)
+        self._restart_at(seg)
         self.mode = MODE_AUTO
-        self._begin_auto(restart=True, segment=seg)
+        self._announce = "AUTO: mission started"
         return ACCEPTED, ""
 
     def set_mission_current(self, seq: int) -> Result:
@@ -282,27 +417,30 @@ class Service:
         seg = self.route.segment_of_seq(max(seq, 1))
         if seg is None or seq >= len(self.missions.mission):
             return DENIED, f"Set current: no item {seq}"
-        self._set_segment(seg)
-        if self.driving_started:
-            self.ctl.set_segment(seg)
-            self.mission_done = False
+        if self._ctl_live:
+            self.ctl.set_segment(seg)  # from wherever the vehicle is, keeping time
         else:
             self.ctl.reset(seg)
+        self._reported_passes = len(self.ctl.status.passed)
+        self.mission_done = False
+        self._set_current(self._wp_seq(seg))
         return ACCEPTED, ""
 
     def request_message(self, msg_id: int, dest: Peer) -> tuple[int, list[Outgoing]]:
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return ACCEPTED, [Outgoing(self._autopilot_version(), dest)]
-        if msg_id == mav.MAVLINK_MSG_ID_PROTOCOL_VERSION:
-            return UNSUPPORTED, []
-        builder = self._builders().get(msg_id)
+        if msg_id == mav.MAVLINK_MSG_ID_STATUSTEXT:
+            return ACCEPTED, statustext(SEV_INFO, self.stats_text(), dest)
+        builder = self._builders.get(msg_id)
         if builder is None:
             return UNSUPPORTED, []
         m = builder()
-        return (ACCEPTED, [Outgoing(m, dest)]) if m is not None else (FAILED, [])
+        if m is None:
+            return FAILED, []
+        return ACCEPTED, [Outgoing(x, dest) for x in (m if isinstance(m, list) else [m])]
 
     def set_message_interval(self, msg_id: int, interval_us: float) -> Result:
-        if msg_id not in self._builders():
+        if msg_id not in self._builders:
             return UNSUPPORTED, f"Stream {msg_id} not available"
         if interval_us == -1:
             self._streams[msg_id] = math.inf
@@ -316,28 +454,35 @@ class Service:
         return ACCEPTED, ""
 
     # ---- driving state -----------------------------------------------------------------
-    def _set_segment(self, seg: int) -> None:
-        assert self.route is not None and self.route.plan is not None
-        seq = self.route.plan.waypoints[seg - 1].seq
-        self._outbox += self.missions.set_current(seq)
-
-    def _begin_auto(self, restart: bool, segment: int | None = None) -> None:
+    def _restart_at(self, seg: int) -> None:
         assert self.ctl is not None
-        if restart or not self.driving_started:
-            seg = segment or self.route.segment_of_seq(max(self.missions.current_seq, 1)) or 1
-            if self.mission_done and segment is None:
-                seg = 1
-                self._set_segment(1)
-            self.ctl.reset(seg)
-            self._reported_passes = 0
+        self.ctl.reset(seg)
+        self._ctl_live = False
+        self._fresh_ctl = False
+        self._reported_passes = 0
         self.mission_done = False
-        self.driving_started = False  # becomes True on the first driving tick
-        self._outbox += statustext(SEV_INFO, "AUTO: mission started")
+        self._set_current(self._wp_seq(seg))
 
-    def _stop_driving(self, why: str) -> None:
+    def _begin_auto(self) -> None:
+        """AUTO entered: restart a finished mission, resume one under way, else start it at
+        the current item. Driving itself waits for arming and odometry."""
+        assert self.ctl is not None and self.route is not None
+        if self.mission_done:
+            self._restart_at(1)
+            self._announce = "AUTO: mission restarted"
+        elif not self._ctl_live or self._fresh_ctl:
+            # Not started yet, or the firmware rebooted since: its time base and the pose
+            # the controller state was built on are gone. Keep the current item.
+            self._restart_at(self.route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
+            self._announce = "AUTO: mission started"
+        else:
+            self._announce = f"AUTO: resuming toward #{self._wp_seq(self.ctl.status.segment)}"
+
+    def _stop_driving(self, why: str, quiet: bool = False) -> None:
         if self.mode == MODE_AUTO:
             self.mode = MODE_HOLD
-            self._outbox += statustext(SEV_INFO, f"HOLD: {why}")
+            if not quiet:
+                self._outbox += statustext(SEV_INFO, f"HOLD: {why}")
         self._last_u = (0.0, 0.0)
 
     @property
@@ -347,29 +492,62 @@ class Service:
 
     # ---- parameters --------------------------------------------------------------------
     def _on_param(self, name: str, value: Any) -> None:
-        if self.store is not None:
-            self.store.save("params", self.params.snapshot())
-        if name in ("VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS") and self.route is not None:
-            try:  # re-plan the mission with the new gains
-                route = self._validate_mission(list(self.route.items))
-            except MissionRejected as exc:
-                self._outbox += statustext(SEV_WARN, f"Re-plan failed: {exc.describe()}")
-            else:
-                self._install_route(route)
-                self._outbox += statustext(SEV_INFO, f"Re-planned after {name} change")
-        elif self.ctl is not None:
-            self.ctl.set_config(self._controller_config())
+        self._persist("params", self.params.snapshot())
+        try:
+            if name == "VFO_ODOM_TMO":
+                self._odom_tmo = float(value)
+            elif name in ROUTE_PARAMS:
+                self._replan(f"{name} change")
+            elif name in CONTROLLER_PARAMS and self.ctl is not None:
+                self.ctl.set_config(self._controller_config())
+        except Exception as exc:  # the value is stored already; say it is not in use
+            self.counters.exceptions += 1
+            log.exception("applying %s", name)
+            self._outbox += statustext(SEV_WARN, f"{name} not applied: {exc}")
 
     # ---- links -------------------------------------------------------------------------
     def _on_vehicle_connect(self) -> None:
+        if self._veh_ever_connected:
+            self._firmware_gone("firmware link re-established")
+        self._veh_ever_connected = self._veh_connected = True
         log.info("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz))
+
+    def _firmware_gone(self, why: str) -> None:
+        """The firmware may have rebooted: no controller state survives, nor arming."""
+        self._fresh_ctl = True
+        if self.armed:
+            self._disarm(why)
+
+    def _on_fw_events(self) -> None:
+        events, self.fw.events = self.fw.events, []
+        for ev in events:
+            if ev == fwe.EV_RESTARTED:
+                self._outbox += statustext(SEV_WARN, "Firmware restarted")
+                self._firmware_gone("firmware restarted")
+            elif ev == fwe.EV_DISARMED and self.armed:
+                self._disarm("firmware disarmed")
+            elif ev == fwe.EV_ENGAGE_FAILED and self.armed:
+                self._disarm("firmware refused GUIDED/arming")
+            elif ev == fwe.EV_LEFT_GUIDED:
+                self._stop_driving("firmware left GUIDED")
+            elif ev == fwe.EV_ORIGIN:
+                if self.route is not None and any(it.is_global for it in self.route.items[1:]):
+                    if self._continuing():
+                        self._outbox += statustext(SEV_WARN, "Firmware origin changed: AUTO "
+                                                   "keeps the old one until HOLD")
+                    else:
+                        self._replan("origin change")
+            elif ev == fwe.EV_ODOMETRY:
+                self._send_vehicle(self.fw.slow_pose_streams())
 
     def _send_vehicle(self, msgs: list[Any]) -> None:
         for m in msgs:
             self.vehicle.send(m)
 
     def _flush(self) -> None:
+        if not self._outbox:
+            return
         out, self._outbox = self._outbox, []
         for o in out:
             self._send_gcs(o)
@@ -384,16 +562,16 @@ class Service:
     def read_links(self, wall_s: float) -> bool:
         """Drain every link (bounded) and dispatch. True when a new odometry sample came."""
         new_odom = False
+        fw = self.fw
         for m in self.vehicle.poll(wall_s):
-            t = m.get_type()
-            if t == "COMMAND_ACK":
-                self.fw.handle_ack(m)
-            elif self.fw.handle(m, wall_s):
+            if fw.handle(m, wall_s):
                 new_odom = True
-        if self.fw.statustexts:
-            for text in self.fw.statustexts:
+        if fw.events:
+            self._on_fw_events()
+        if fw.statustexts:
+            for text in fw.statustexts:
                 self._outbox += statustext(SEV_INFO, f"fw: {text}"[:50])
-            self.fw.statustexts.clear()
+            fw.statustexts.clear()
         for link in self.gcs:
             for m in link.poll(wall_s):
                 self._handle_gcs(m, link, wall_s)
@@ -428,15 +606,17 @@ class Service:
         try:
             if t.startswith("MISSION_"):
                 out = self.missions.handle(m, wall_s)
-                if getattr(self, "_save_after_replace", False):
-                    self._save_after_replace = False
+                if self._pending_current is not None:
+                    seq, self._pending_current = self._pending_current, None
+                    self.missions.set_current(seq)
+                    out.append(Outgoing(self._mission_current(), None))
+                if self._mission_dirty:
+                    self._mission_dirty = False
                     self._save_mission()
             elif t.startswith("PARAM_") or t == "FILE_TRANSFER_PROTOCOL":
                 out = self.param_server.handle(m, wall_s)
             elif t in ("COMMAND_LONG", "COMMAND_INT", "SET_MODE"):
                 out = self.commands.handle(m, wall_s)
-            elif t == "REQUEST_DATA_STREAM":
-                out = []
             else:
                 out = []
         except Exception:  # a protocol bug must not take the vehicle down
@@ -447,27 +627,39 @@ class Service:
 
     # ---- scheduled jobs ----------------------------------------------------------------
     def job_control(self, loop_s: float, wall_s: float) -> None:
+        """The hot path (every tick, up to 500 Hz): one controller step per new sample."""
         odom = self.fw.odom
         if odom is None:
             return
-        fresh = odom.wall_s
-        if self.driving and not self.odom_lost:
-            ctl = self.ctl
-            assert ctl is not None
-            if not self.driving_started:
-                self.driving_started = True
-            u1, u2 = ctl.step(odom.t_s, odom.theta_rad, odom.x_m, odom.y_m)
-            self._report_progress()
+        age = wall_s - odom.wall_s
+        ctl = self.ctl
+        if (ctl is not None and self.armed and self.mode == MODE_AUTO and not self.mission_done
+                and not self.odom_lost and age <= self._odom_tmo):
+            seq = self.fw.odom_seq
+            if seq != self._stepped_seq:
+                self._stepped_seq = seq
+                if self._announce is not None:
+                    self._outbox += statustext(SEV_INFO, self._announce)
+                    self._announce = None
+                self._ctl_live = True
+                u1, u2 = ctl.step(odom.t_s, odom.theta_rad, odom.x_m, odom.y_m)
+                st = ctl.status
+                if len(st.passed) != self._reported_passes or st.complete:
+                    self._report_progress()
+                    if self.mission_done:
+                        u1 = u2 = 0.0
+                self._last_u = (u1, u2)
+                if self._control_log is not None:
+                    self._log_tick(odom)
+            else:
+                u1, u2 = self._last_u  # no new sample: hold the command
         else:
             u1 = u2 = 0.0
-        self._last_u = (u1, u2)
-        if self.armed or self.cfg.clock == "vehicle":
-            # In lockstep the firmware waits for an answer to every sample, so answer always.
+            self._last_u = (0.0, 0.0)
+        if self.armed or self._answer_always:
             self.vehicle.send(self.fw.setpoint(u1, u2, odom.time_boot_ms))
             self.counters.setpoints += 1
-        self.odom_age.append(wall_s - fresh)
-        if self._control_log is not None and self.ctl is not None and self.driving:
-            self._log_tick(odom)
+        self.odom_age.append(age)
 
     def _report_progress(self) -> None:
         ctl = self.ctl
@@ -478,21 +670,18 @@ class Service:
             self._reported_passes += 1
             self._outbox.append(self.missions.item_reached_msg(seq))
             self._outbox += statustext(SEV_INFO, f"Reached waypoint #{seq} at {t:.2f} s")
-            nxt = st.segment
             if self.route and self.route.plan and not st.final_stage:
-                self._outbox += self.missions.set_current(self.route.plan.waypoints[nxt - 1].seq)
+                self._set_current(self._wp_seq(st.segment))
         if st.complete and not self.mission_done:
             self.mission_done = True
             self.mode = MODE_HOLD
             self._last_u = (0.0, 0.0)
             tn = st.passed[-1][2] if st.passed else float("nan")
             self._outbox += statustext(SEV_INFO, f"Mission complete: tau_N {tn:.2f} s")
-        self._flush()
+            self._outbox.append(Outgoing(self._mission_current(), None))
 
     def _log_tick(self, odom: Any) -> None:
         st = self.ctl.status  # type: ignore[union-attr]
-        import json
-
         self._control_log.write(json.dumps({  # type: ignore[union-attr]
             "t": odom.t_s, "theta": odom.theta_rad, "x": odom.x_m, "y": odom.y_m,
             "segment": st.segment, "theta_a": st.theta_a_rad, "e_norm": st.e_norm_m,
@@ -500,27 +689,31 @@ class Service:
         }) + "\n")
 
     def job_telemetry(self, loop_s: float, wall_s: float) -> None:
-        builders = self._builders()
+        builders = self._builders
         for msg_id, interval in self._streams.items():
-            if not math.isfinite(interval):
+            if interval == math.inf:
                 continue
             due = self._stream_next.get(msg_id, 0.0)
             if wall_s < due:
                 continue
             self._stream_next[msg_id] = wall_s + interval if wall_s - due > interval else due + interval
             m = builders[msg_id]()
-            if m is not None:
-                for link in self.gcs:
+            if m is None:
+                continue
+            for link in self.gcs:
+                if isinstance(m, list):
+                    for x in m:
+                        link.send(x)
+                else:
                     link.send(m)
 
     def job_protocols(self, loop_s: float, wall_s: float) -> None:
         self._outbox += self.missions.poll(wall_s)
         self._outbox += self.param_server.poll(wall_s)
-        self._flush()
 
     def job_failsafes(self, loop_s: float, wall_s: float) -> None:
         odom = self.fw.odom
-        tmo = float(self.params.get("VFO_ODOM_TMO"))
+        tmo = self._odom_tmo
         stale = odom is None or wall_s - odom.wall_s > tmo
         if stale and not self.odom_lost and odom is not None:
             self.odom_lost = True
@@ -530,19 +723,26 @@ class Service:
             self._outbox += statustext(SEV_CRIT, f"Odometry lost (> {tmo:g} s): stopped")
         elif not stale and self.odom_lost:
             self.odom_lost = False
-            self._outbox += statustext(SEV_INFO, "Odometry back: resuming")
+            text = "Odometry back: resuming" if self.driving else "Odometry back"
+            self._outbox += statustext(SEV_INFO, text)
         if (int(self.params.get("FS_GCS_ENABLE")) == 1 and self._gcs_seen_wall is not None
                 and not self._gcs_lost
                 and wall_s - self._gcs_seen_wall > float(self.params.get("FS_GCS_TIMEOUT"))):
             self._gcs_lost = True
             if self.mode == MODE_AUTO:
                 self._stop_driving("ground station lost")
-        self._flush()
 
     def job_vehicle_upkeep(self, loop_s: float, wall_s: float) -> None:
         self.vehicle.send(self.fw.companion_heartbeat())
         self._send_vehicle(self.fw.upkeep(wall_s))
-        if self.fw.odom is None or self.odom_lost:
+        if self.fw.events:
+            self._on_fw_events()
+        connected = self.vehicle.connected
+        if self._veh_connected and not connected:
+            self._outbox += statustext(SEV_WARN, "Firmware link lost")
+            self._firmware_gone("firmware link lost")
+        self._veh_connected = connected
+        if connected and (self.fw.odom is None or self.odom_lost):
             # No odometry: (re)ask for the streams, e.g. after the firmware restarted.
             self._send_vehicle(self.fw.stream_requests(self.rate_hz))
 
@@ -555,8 +755,31 @@ class Service:
         if self.counters.ticks > 0:
             log.info("%s, cpu %.1f%%", self.stats.line(), 100 * self.cpu_share)
 
+    # ---- loop statistics for the operator -----------------------------------------------
+    def _stats(self, wall_s: float) -> dict[str, Any]:
+        if wall_s - self._stats_at >= STATS_REFRESH_S:
+            self._stats_at = wall_s
+            self._stats_cache = self.stats.summary()
+        return self._stats_cache
+
+    def stats_text(self) -> str:
+        """One STATUSTEXT (<= 50 chars): deadline error p99, tick time p99, overruns."""
+        s = self.stats.summary()
+        return (f"Loop err p99 {s['err_p99_s'] * 1e3:.2f}ms tick p99 "
+                f"{s['tick_p99_s'] * 1e3:.2f}ms ovr {s['overruns']}")
+
+    def _named_values(self) -> list[Any]:
+        now = self.wall.now()
+        s = self._stats(now)
+        o = self.fw.odom
+        age_ms = (now - o.wall_s) * 1e3 if o is not None else math.nan
+        values = (s["err_p99_s"] * 1e3, s["tick_p99_s"] * 1e3, float(s["overruns"]), age_ms)
+        t = self._time_ms()
+        return [mav.MAVLink_named_value_float_message(t, name.encode(), v)
+                for name, v in zip(NAMED_VALUES, values, strict=True)]
+
     # ---- GCS messages ------------------------------------------------------------------
-    def _builders(self) -> dict[int, Any]:
+    def _make_builders(self) -> dict[int, Any]:
         return {
             mav.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mav.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -564,9 +787,10 @@ class Service:
             mav.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
             mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: self._nav_output,
-            mav.MAVLINK_MSG_ID_MISSION_CURRENT: lambda: self.missions.mission_current_msg(0.0).msg,
+            mav.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
             mav.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_origin,
+            mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: self._named_values,
         }
 
     def _time_ms(self) -> int:
@@ -597,7 +821,7 @@ class Service:
         o = self.fw.odom
         if o is None:
             return None
-        u1, u2 = self._last_u
+        u2 = self._last_u[1]
         return mav.MAVLink_local_position_ned_message(
             self._time_ms(), o.x_m, o.y_m, 0.0, u2 * math.cos(o.theta_rad),
             u2 * math.sin(o.theta_rad), 0.0)
@@ -612,6 +836,8 @@ class Service:
     def _origin(self) -> tuple[float, float] | None:
         if self.fw.origin_latlon is not None:
             return self.fw.origin_latlon
+        if self._saved_origin is not None:
+            return self._saved_origin
         items = self.missions.mission
         if items and items[0].is_global:
             return items[0].x, items[0].y
@@ -634,17 +860,32 @@ class Service:
             return None
         return mav.MAVLink_home_position_message(
             int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)), 0, 0.0, 0.0, 0.0,
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self._time_ms() * 1000)
 
     def _gps_origin(self) -> Any:
         origin = self._origin()
         if origin is None:
             return None
         return mav.MAVLink_gps_global_origin_message(
-            int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)), 0)
+            int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)), 0, self._time_ms() * 1000)
+
+    def _mission_current(self) -> Any:
+        if self.route is None or self.route.plan is None:
+            state = None  # the mission server says "no mission"
+        elif self.mission_done:
+            state = mav.MISSION_STATE_COMPLETE
+        elif self.driving:
+            state = mav.MISSION_STATE_ACTIVE
+        elif self._ctl_live:
+            state = mav.MISSION_STATE_PAUSED
+        else:
+            state = mav.MISSION_STATE_NOT_STARTED
+        return self.missions.mission_current_msg(0.0, state).msg
 
     def _nav_output(self) -> Any:
-        if self.ctl is None or not self.driving_started:
+        """nav_bearing = theta_a (the VFO's auxiliary orientation), target_bearing = bearing to
+        the active way-point, wp_dist = ||e_i||, xtrack = distance from the segment line."""
+        if self.ctl is None or not self._ctl_live:
             return None
         st = self.ctl.status
         p = self.route.plan if self.route else None
@@ -719,24 +960,24 @@ class Service:
             else:
                 wall.sleep_until(wall.now() + 0.001)
             now = wall.now()
-            self.read_links(now)
-            if self.fw.odom_seq != last_seq:
-                last_seq = self.fw.odom_seq
-                t0 = time.perf_counter()
-                try:
+            try:
+                self.read_links(now)
+                if self.fw.odom_seq != last_seq:
+                    last_seq = self.fw.odom_seq
+                    t0 = time.perf_counter()
                     self.counters.ticks += 1
                     self.sched.run(self.fw.odom.t_s, now)  # type: ignore[union-attr]
                     self._flush()
-                except Exception:
-                    self.counters.exceptions += 1
-                    log.exception("tick failed")
-                self.stats.record(0.0, time.perf_counter() - t0)
-                last_wall_jobs = now
-            elif now - last_wall_jobs > 0.02:
-                # No odometry: keep the ground-station side alive on wall time.
-                last_wall_jobs = now
-                self.sched.run(math.nan, now, loop_jobs=False)
-                self._flush()
+                    self.stats.record(0.0, time.perf_counter() - t0)
+                    last_wall_jobs = now
+                elif now - last_wall_jobs > 0.02:
+                    # No odometry: keep the ground-station side alive on wall time.
+                    last_wall_jobs = now
+                    self.sched.run(math.nan, now, loop_jobs=False)
+                    self._flush()
+            except Exception:
+                self.counters.exceptions += 1
+                log.exception("tick failed")
 
     def _fds(self) -> list[int]:
         fds = []
@@ -751,6 +992,8 @@ class Service:
             link.close()
         if self._control_log is not None:
             self._control_log.close()
+        if self._saver is not None:
+            self._saver.close()
 
 
 def default_state_dir() -> Path:
