@@ -45,6 +45,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="comma-separated ground-station system ids allowed to change state")
     p.add_argument("--signing-key", type=Path, default=None,
                    help="32-byte MAVLink 2 signing key file for the ground-station links")
+    p.add_argument("--no-phase-lock", action="store_true",
+                   help="wall clock: keep the tick grid where it started instead of placing "
+                        "ticks just after odometry arrivals")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -77,7 +80,8 @@ def build_service(args: argparse.Namespace) -> Service:
         raise ValueError(f"--sysid must be in 1..255, got {args.sysid}")
     sysid = args.sysid or _stored_sysid(state_dir) or 1
     cfg = ServiceConfig(sysid=sysid, rate_hz=args.rate_hz, clock=args.clock, state_dir=state_dir,
-                        gcs_allow=allow, control_log=args.control_log)
+                        gcs_allow=allow, control_log=args.control_log,
+                        phase_lock=not args.no_phase_lock)
     vehicle = open_link(args.vehicle, source_system=sysid, source_component=COMPANION_COMPID,
                         baud=args.baud)
     gcs = [open_link(u, source_system=sysid, source_component=1, baud=args.baud)

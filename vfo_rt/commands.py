@@ -46,6 +46,7 @@ class CommandServer:
             c.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             c.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
+            c.MAV_CMD_GET_HOME_POSITION: self._home,  # older ground stations (MAVProxy) ask so
             c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated, still sent by some GCSes
         }
         self.refused = 0
@@ -114,6 +115,10 @@ class CommandServer:
     def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
         return r, "" if r == mav.MAV_RESULT_ACCEPTED else "home position not known", replies
+
+    def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
+        r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
+        return r, "" if r == mav.MAV_RESULT_ACCEPTED else "no home position yet", replies
 
     def _set_interval(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, why = self.control.set_message_interval(_int(msg.param1), float(msg.param2))

@@ -81,7 +81,7 @@ class MissionServer:
         sysid: int,
         compid: int,
         validate: Callable[[list[MissionItem]], object],
-        on_replace: Callable[[list[MissionItem], object], None],
+        on_replace: Callable[[list[MissionItem], object], int | None],
         on_clear: Callable[[], None] | None = None,
         on_set_current: Callable[[int], bool] | None = None,
         *,
@@ -90,7 +90,8 @@ class MissionServer:
         max_retries: int = MAX_RETRIES,
     ) -> None:
         """`validate(items)` returns a plan or raises MissionRejected; `on_replace(items, plan)`
-        runs before the new mission becomes active here (if it raises, nothing changes);
+        runs before the new mission becomes active here (if it raises, nothing changes) and
+        may return the seq to make current (None: the first item after home);
         `on_clear()` may raise MissionRejected to refuse; `on_set_current(seq)` returns False
         to refuse."""
         self.sysid = sysid
@@ -263,9 +264,12 @@ class MissionServer:
                 up.peer, mav.MAV_MISSION_ERROR, f"Mission rejected: internal {type(exc).__name__}"
             )
         # Callback first: if the service fails to swap, our copy must keep matching its one.
-        self._on_replace(list(items), plan)
+        current = self._on_replace(list(items), plan)
         self._mission = list(items)
-        self._current = 1 if len(items) > 1 else 0
+        if isinstance(current, int) and 0 <= current < len(items):
+            self._current = current  # the service continues toward this item
+        else:
+            self._current = 1 if len(items) > 1 else 0
         self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ACCEPTED)
         return [self._ack(up.peer, mav.MAV_MISSION_ACCEPTED)]
 

@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import os
-import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -27,11 +26,11 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt import firmware as fwe
+from vfo_rt import gcs_telemetry as tm
 from vfo_rt.clock import Clock, Deadlines, LoopStats, WallClock
 from vfo_rt.commands import CommandServer, Result
 from vfo_rt.controller import LIMIT_NONE, ControllerConfig, Limits, VfoController
 from vfo_rt.firmware import FirmwareSide
-from vfo_rt.geo import ned_to_latlon
 from vfo_rt.links import Link
 from vfo_rt.mission import MissionItem
 from vfo_rt.mission_protocol import MissionRejected, MissionServer
@@ -40,7 +39,7 @@ from vfo_rt.params import ParamStore
 from vfo_rt.protocol_types import Outgoing, Peer, statustext
 from vfo_rt.route import Route, RouteError, RouteSettings, build_route
 from vfo_rt.scheduler import Scheduler
-from vfo_rt.state_store import StateStore
+from vfo_rt.state_store import BackgroundSaver, StateStore
 
 log = logging.getLogger("vfo_rt.service")
 
@@ -82,6 +81,7 @@ class ServiceConfig:
     fw_compid: int = 1
     gcs_allow: frozenset[int] | None = None  # ground-station system ids allowed to write
     control_log: Path | None = None  # per-tick controller internals, JSON lines
+    phase_lock: bool = True  # wall clock: place ticks just after odometry arrivals
     stats_interval_s: float = 10.0
 
 
@@ -95,45 +95,6 @@ class Counters:
     bad_frames: int = 0
     exceptions: int = 0
     extra: dict[str, int] = field(default_factory=dict)
-
-
-class _Saver:
-    """Writes state off the control thread: a save fsyncs, which takes tens of ms on an SD
-    card. The newest value per name wins; close() writes what is still pending."""
-
-    def __init__(self, store: StateStore) -> None:
-        self.store = store
-        self._pending: dict[str, Any] = {}
-        self._cv = threading.Condition()
-        self._closing = False
-        self._thread = threading.Thread(target=self._run, name="vfo-rt-state", daemon=True)
-        self._thread.start()
-
-    def save(self, name: str, obj: Any) -> None:
-        """`obj` must not change afterwards (pass a snapshot)."""
-        with self._cv:
-            self._pending[name] = obj
-            self._cv.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while not self._pending and not self._closing:
-                    self._cv.wait()
-                if not self._pending:
-                    return
-                batch, self._pending = self._pending, {}
-            for name, obj in batch.items():
-                try:
-                    self.store.save(name, obj)
-                except Exception:  # a full disk must not stop the vehicle
-                    log.exception("saving %s failed", name)
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        with self._cv:
-            self._closing = True
-            self._cv.notify()
-        self._thread.join(timeout_s)
 
 
 class Service:
@@ -156,7 +117,7 @@ class Service:
         self.params = ParamStore()
         self.store = StateStore(config.state_dir) if config.state_dir else None
         self._load_params()
-        self._saver = _Saver(self.store) if self.store is not None else None
+        self._saver = BackgroundSaver(self.store) if self.store is not None else None
         self.rate_hz = float(config.rate_hz or self.params.get("VFO_RATE_HZ"))
         self.sysid = config.sysid
         self.fw = FirmwareSide(self.sysid, config.fw_sysid, config.fw_compid)
@@ -174,7 +135,6 @@ class Service:
         self._ctl_live = False  # ctl stepped since its last reset: resume, don't restart
         self._fresh_ctl = False  # firmware rebooted/reconnected: the next start resets ctl
         self._announce: str | None = None  # STATUSTEXT for the first driving tick
-        self._pending_current: int | None = None  # MISSION_CURRENT to set after an upload
         self._mission_dirty = False
         self._saved_origin: tuple[float, float] | None = None
         self._answer_always = config.clock == "vehicle"  # lockstep waits for every answer
@@ -198,6 +158,7 @@ class Service:
         self._cpu_mark = (time.monotonic(), time.process_time())
         self.cpu_share = 0.0
         self.deadlines: Deadlines | None = None
+        self.phase_lock: Any = None  # the loop's PhaseLock, when running on the wall clock
         self.sched = Scheduler.bind(self)
         self._control_log = open(config.control_log, "a") if config.control_log else None  # noqa: SIM115
         self.params.add_listener(self._on_param)
@@ -272,7 +233,7 @@ class Service:
         """Is a mission under way (driving, or paused in HOLD / by an odometry gap)?"""
         return self.ctl is not None and self._ctl_live and not self.mission_done
 
-    def _replace_mission(self, items: list[MissionItem], route: Route) -> None:
+    def _replace_mission(self, items: list[MissionItem], route: Route) -> int | None:
         """A complete, accepted upload: swap atomically. Under way, driving continues toward
         the current item of the new mission (the first way-point at or after the current seq,
         else its last way-point); otherwise the new mission starts from its first way-point."""
@@ -280,14 +241,13 @@ class Service:
         if route.plan is not None and self._continuing():
             seg = route.segment_of_seq(max(self.missions.current_seq, 1)) or route.plan.n
         self._install_route(route, seg, keep=self._continuing())
-        if route.plan is not None:
-            # The mission server makes item 1 current after this callback; put ours back then.
-            self._pending_current = route.plan.waypoints[seg - 1].seq
         self._mission_dirty = True
         n = route.n_waypoints
         d = route.plan.predicted_duration_s if route.plan else None
         text = f"Mission: {n} WP" + (f", predicted {d:.1f} s" if d is not None else "")
         self._outbox += statustext(SEV_INFO, text)
+        # the mission server makes this item current
+        return route.plan.waypoints[seg - 1].seq if route.plan is not None else None
 
     def _install_route(self, route: Route, segment: int = 1, keep: bool = False) -> None:
         """Make `route` active at way-point `segment`; keep=True carries the controller's
@@ -428,7 +388,7 @@ class Service:
 
     def request_message(self, msg_id: int, dest: Peer) -> tuple[int, list[Outgoing]]:
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return ACCEPTED, [Outgoing(self._autopilot_version(), dest)]
+            return ACCEPTED, [Outgoing(tm.autopilot_version(), dest)]
         if msg_id == mav.MAVLINK_MSG_ID_STATUSTEXT:
             return ACCEPTED, statustext(SEV_INFO, self.stats_text(), dest)
         builder = self._builders.get(msg_id)
@@ -545,7 +505,7 @@ class Service:
         for m in msgs:
             self.vehicle.send(m)
 
-    def _flush(self) -> None:
+    def flush(self) -> None:
         if not self._outbox:
             return
         out, self._outbox = self._outbox, []
@@ -575,7 +535,7 @@ class Service:
         for link in self.gcs:
             for m in link.poll(wall_s):
                 self._handle_gcs(m, link, wall_s)
-        self._flush()
+        self.flush()
         return new_odom
 
     _WRITES = frozenset({
@@ -606,13 +566,10 @@ class Service:
         try:
             if t.startswith("MISSION_"):
                 out = self.missions.handle(m, wall_s)
-                if self._pending_current is not None:
-                    seq, self._pending_current = self._pending_current, None
-                    self.missions.set_current(seq)
-                    out.append(Outgoing(self._mission_current(), None))
                 if self._mission_dirty:
                     self._mission_dirty = False
                     self._save_mission()
+                    out.append(Outgoing(self._mission_current(), None))
             elif t.startswith("PARAM_") or t == "FILE_TRANSFER_PROTOCOL":
                 out = self.param_server.handle(m, wall_s)
             elif t in ("COMMAND_LONG", "COMMAND_INT", "SET_MODE"):
@@ -768,16 +725,6 @@ class Service:
         return (f"Loop err p99 {s['err_p99_s'] * 1e3:.2f}ms tick p99 "
                 f"{s['tick_p99_s'] * 1e3:.2f}ms ovr {s['overruns']}")
 
-    def _named_values(self) -> list[Any]:
-        now = self.wall.now()
-        s = self._stats(now)
-        o = self.fw.odom
-        age_ms = (now - o.wall_s) * 1e3 if o is not None else math.nan
-        values = (s["err_p99_s"] * 1e3, s["tick_p99_s"] * 1e3, float(s["overruns"]), age_ms)
-        t = self._time_ms()
-        return [mav.MAVLink_named_value_float_message(t, name.encode(), v)
-                for name, v in zip(NAMED_VALUES, values, strict=True)]
-
     # ---- GCS messages ------------------------------------------------------------------
     def _make_builders(self) -> dict[int, Any]:
         return {
@@ -798,40 +745,20 @@ class Service:
         return (o.time_boot_ms if o else 0) & 0xFFFFFFFF
 
     def _heartbeat(self) -> Any:
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.mode == MODE_AUTO:
-            base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.odom_lost and self.armed:
-            state = mav.MAV_STATE_CRITICAL
-        else:
-            state = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
-        return mav.MAVLink_heartbeat_message(
-            mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, state, 3)
+        return tm.heartbeat(self.mode, self.armed, self.odom_lost and self.armed)
 
     def _sys_status(self) -> Any:
-        sensors = mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_GPS
-        health = 0 if self.odom_lost or self.fw.odom is None else sensors
-        load = int(min(1000, self.cpu_share * 1000))
-        return mav.MAVLink_sys_status_message(sensors, sensors, health, load, 0, -1, -1, 0,
-                                              self.counters.bad_frames & 0xFFFF, 0, 0, 0, 0)
+        ok = not self.odom_lost and self.fw.odom is not None
+        return tm.sys_status(ok, self.cpu_share, self.counters.bad_frames)
 
     def _local_position(self) -> Any:
         o = self.fw.odom
-        if o is None:
-            return None
-        u2 = self._last_u[1]
-        return mav.MAVLink_local_position_ned_message(
-            self._time_ms(), o.x_m, o.y_m, 0.0, u2 * math.cos(o.theta_rad),
-            u2 * math.sin(o.theta_rad), 0.0)
+        return None if o is None else tm.local_position(
+            self._time_ms(), o.x_m, o.y_m, o.theta_rad, self._last_u[1])
 
     def _attitude(self) -> Any:
         o = self.fw.odom
-        if o is None:
-            return None
-        return mav.MAVLink_attitude_message(self._time_ms(), 0.0, 0.0, o.theta_rad, 0.0, 0.0,
-                                            self._last_u[0])
+        return None if o is None else tm.attitude(self._time_ms(), o.theta_rad, self._last_u[0])
 
     def _origin(self) -> tuple[float, float] | None:
         if self.fw.origin_latlon is not None:
@@ -847,27 +774,16 @@ class Service:
         o, origin = self.fw.odom, self._origin()
         if o is None or origin is None:
             return None
-        lat, lon = ned_to_latlon(o.x_m, o.y_m, *origin)
-        hdg = int(round(math.degrees(o.theta_rad) * 100)) % 36000
-        u2 = self._last_u[1]
-        return mav.MAVLink_global_position_int_message(
-            self._time_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), 0, 0,
-            int(u2 * math.cos(o.theta_rad) * 100), int(u2 * math.sin(o.theta_rad) * 100), 0, hdg)
+        return tm.global_position(self._time_ms(), o.x_m, o.y_m, o.theta_rad, self._last_u[1],
+                                  origin)
 
     def _home_position(self) -> Any:
         origin = self._origin()
-        if origin is None:
-            return None
-        return mav.MAVLink_home_position_message(
-            int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)), 0, 0.0, 0.0, 0.0,
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self._time_ms() * 1000)
+        return None if origin is None else tm.home_position(self._time_ms(), origin)
 
     def _gps_origin(self) -> Any:
         origin = self._origin()
-        if origin is None:
-            return None
-        return mav.MAVLink_gps_global_origin_message(
-            int(round(origin[0] * 1e7)), int(round(origin[1] * 1e7)), 0, self._time_ms() * 1000)
+        return None if origin is None else tm.gps_origin(self._time_ms(), origin)
 
     def _mission_current(self) -> Any:
         if self.route is None or self.route.plan is None:
@@ -883,28 +799,21 @@ class Service:
         return self.missions.mission_current_msg(0.0, state).msg
 
     def _nav_output(self) -> Any:
-        """nav_bearing = theta_a (the VFO's auxiliary orientation), target_bearing = bearing to
-        the active way-point, wp_dist = ||e_i||, xtrack = distance from the segment line."""
-        if self.ctl is None or not self._ctl_live:
+        if self.ctl is None or not self._ctl_live or self.route is None or self.route.plan is None:
             return None
         st = self.ctl.status
-        p = self.route.plan if self.route else None
-        tgt = 0.0
-        if p is not None and self.fw.odom is not None:
-            w = p.waypoints[st.segment - 1]
-            tgt = math.degrees(math.atan2(w.y_m - self.fw.odom.y_m, w.x_m - self.fw.odom.x_m))
-        bearing = math.degrees(math.remainder(st.theta_a_rad, 2 * math.pi))
-        return mav.MAVLink_nav_controller_output_message(
-            0.0, 0.0, int(round(bearing)), int(round(tgt)),
-            min(int(round(st.e_norm_m)), 65535), 0.0, 0.0, float(st.xtrack_m))
+        o = self.fw.odom
+        w = self.route.plan.waypoints[st.segment - 1]
+        tgt = math.atan2(w.y_m - o.y_m, w.x_m - o.x_m) if o is not None else 0.0
+        return tm.nav_controller_output(st.theta_a_rad, tgt, st.e_norm_m, st.xtrack_m)
 
-    def _autopilot_version(self) -> Any:
-        caps = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-                | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
-        return mav.MAVLink_autopilot_version_message(
-            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
+    def _named_values(self) -> list[Any]:
+        now = self.wall.now()
+        s = self._stats(now)
+        o = self.fw.odom
+        age_ms = (now - o.wall_s) * 1e3 if o is not None else math.nan
+        values = (s["err_p99_s"] * 1e3, s["tick_p99_s"] * 1e3, float(s["overruns"]), age_ms)
+        return tm.named_values(self._time_ms(), NAMED_VALUES, values)
 
     # ---- the loop ----------------------------------------------------------------------
     def tick(self, loop_s: float, wall_s: float) -> None:
@@ -912,74 +821,19 @@ class Service:
         self.counters.ticks += 1
         self.read_links(wall_s)
         self.sched.run(loop_s, wall_s)
-        self._flush()
+        self.flush()
 
     def run(self, stop: Any = None, max_ticks: int | None = None) -> None:
         """Run until stop.is_set() (or max_ticks). Never raises for link trouble."""
-        T = 1.0 / self.rate_hz
+        from vfo_rt import loop
+
         if self.cfg.clock == "vehicle":
-            self._run_vehicle_clock(stop, max_ticks)
-            return
-        wall = self.wall
-        dl = self.deadlines = Deadlines(T, wall.now())
-        self.stats.deadlines = dl
-        while not (stop is not None and stop.is_set()) and not (
-                max_ticks is not None and self.counters.ticks >= max_ticks):
-            target = dl.next()
-            while True:  # wait for the deadline, reading what arrives meanwhile
-                now = wall.now()
-                if now >= target - 0.0003:
-                    break
-                fds = self._fds()
-                if fds and hasattr(wall, "wait_readable"):
-                    if wall.wait_readable(fds, target - 0.0003):
-                        self.read_links(wall.now())
-                else:
-                    wall.sleep_until(target - 0.0003)
-            wall.sleep_until(target)
-            start = wall.now()
-            try:
-                self.tick(start, start)
-            except Exception:
-                self.counters.exceptions += 1
-                log.exception("tick failed")
-            end = wall.now()
-            self.stats.record(start - target, end - start)
-            dl.after_tick(end)
+            loop.run_vehicle_clock(self, stop, max_ticks)
+        else:
+            loop.run_wall(self, stop, max_ticks)
 
-    def _run_vehicle_clock(self, stop: Any, max_ticks: int | None) -> None:
-        """Tick once per new odometry sample, at the firmware's time; GCS work on wall time."""
-        wall = self.wall
-        last_seq = self.fw.odom_seq
-        last_wall_jobs = 0.0
-        while not (stop is not None and stop.is_set()) and not (
-                max_ticks is not None and self.counters.ticks >= max_ticks):
-            fds = self._fds()
-            if fds and hasattr(wall, "wait_readable"):
-                wall.wait_readable(fds, wall.now() + 0.01)
-            else:
-                wall.sleep_until(wall.now() + 0.001)
-            now = wall.now()
-            try:
-                self.read_links(now)
-                if self.fw.odom_seq != last_seq:
-                    last_seq = self.fw.odom_seq
-                    t0 = time.perf_counter()
-                    self.counters.ticks += 1
-                    self.sched.run(self.fw.odom.t_s, now)  # type: ignore[union-attr]
-                    self._flush()
-                    self.stats.record(0.0, time.perf_counter() - t0)
-                    last_wall_jobs = now
-                elif now - last_wall_jobs > 0.02:
-                    # No odometry: keep the ground-station side alive on wall time.
-                    last_wall_jobs = now
-                    self.sched.run(math.nan, now, loop_jobs=False)
-                    self._flush()
-            except Exception:
-                self.counters.exceptions += 1
-                log.exception("tick failed")
-
-    def _fds(self) -> list[int]:
+    def fds(self) -> list[int]:
+        """File descriptors of every link, for select()."""
         fds = []
         for link in (self.vehicle, *self.gcs):
             fd = link.fileno()

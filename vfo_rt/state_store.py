@@ -17,6 +17,7 @@ import logging
 import os
 import re
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -103,3 +104,42 @@ class StateStore:
             pass
         finally:
             os.close(fd)
+
+
+class BackgroundSaver:
+    """Writes state off the control thread: a save fsyncs, which takes tens of ms on an SD
+    card. The newest value per name wins; close() writes what is still pending."""
+
+    def __init__(self, store: StateStore) -> None:
+        self.store = store
+        self._pending: dict[str, Any] = {}
+        self._cv = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="vfo-rt-state", daemon=True)
+        self._thread.start()
+
+    def save(self, name: str, obj: Any) -> None:
+        """`obj` must not change afterwards (pass a snapshot)."""
+        with self._cv:
+            self._pending[name] = obj
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._closing:
+                    self._cv.wait()
+                if not self._pending:
+                    return
+                batch, self._pending = self._pending, {}
+            for name, obj in batch.items():
+                try:
+                    self.store.save(name, obj)
+                except Exception:  # a full disk must not stop the vehicle
+                    log.exception("saving %s failed", name)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        self._thread.join(timeout_s)

@@ -1,0 +1,149 @@
+"""The service's run loops.
+
+Wall clock: ticks on deadlines t0 + k*T of the monotonic clock (no drift; an overrun skips to
+the next grid point, never a burst of catch-up ticks). Between deadlines the loop waits in
+select() on every link and handles what arrives at once. With phase lock on, the grid is
+placed `lead_s` after odometry arrivals, so each tick acts on a sample that is a fraction of
+a millisecond old instead of up to a whole period.
+
+Vehicle clock: one tick per new odometry sample at the firmware's time stamp (real time,
+sped up or lockstep); ground-station jobs keep running on the wall clock when odometry stops.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+from vfo_rt.clock import Deadlines
+
+if TYPE_CHECKING:
+    from vfo_rt.service import Service
+
+log = logging.getLogger("vfo_rt.loop")
+
+SPIN_MARGIN_S = 0.0003  # the last stretch before a deadline is spun, not slept (precision)
+VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
+WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
+
+
+class PhaseLock:
+    """Estimates where odometry samples arrive within the tick period, and says how far to
+    move the deadline grid so ticks fall `lead_s` after them.
+
+    The phase is a circular mean of (arrival - t0) mod T over a window of samples; when the
+    arrivals do not cluster at one phase (odometry at another rate than the loop, or heavy
+    jitter) it proposes nothing."""
+
+    def __init__(self, period_s: float, lead_s: float = 0.001, window: int = 50,
+                 min_shift_s: float = 0.00025) -> None:
+        self.period_s = period_s
+        self.lead_s = lead_s
+        self.window = window
+        self.min_shift_s = min_shift_s
+        self._sin: deque[float] = deque(maxlen=window)
+        self._cos: deque[float] = deque(maxlen=window)
+        self.shifts = 0
+
+    def arrival(self, t_s: float, t0_s: float) -> None:
+        a = 2.0 * math.pi * ((t_s - t0_s) % self.period_s) / self.period_s
+        self._sin.append(math.sin(a))
+        self._cos.append(math.cos(a))
+
+    def correction(self) -> float | None:
+        """Seconds to add to t0 (in (-T/2, T/2]), or None: not enough evidence / no change."""
+        n = len(self._sin)
+        if n < self.window:
+            return None
+        s, c = sum(self._sin) / n, sum(self._cos) / n
+        if math.hypot(s, c) < 0.9:  # arrivals spread over the period: no single phase
+            return None
+        phase = (math.atan2(s, c) / (2.0 * math.pi)) * self.period_s
+        delta = math.remainder(phase + self.lead_s, self.period_s)
+        if abs(delta) < self.min_shift_s:
+            return None
+        self._sin.clear()  # samples were measured against the old grid
+        self._cos.clear()
+        self.shifts += 1
+        return delta
+
+
+def _stopped(svc: Service, stop: Any, max_ticks: int | None) -> bool:
+    return (stop is not None and stop.is_set()) or (
+        max_ticks is not None and svc.counters.ticks >= max_ticks)
+
+
+def run_wall(svc: Service, stop: Any = None, max_ticks: int | None = None) -> None:
+    wall = svc.wall
+    T = 1.0 / svc.rate_hz
+    dl = svc.deadlines = Deadlines(T, wall.now())
+    svc.stats.deadlines = dl
+    lock = PhaseLock(T) if svc.cfg.phase_lock else None
+    svc.phase_lock = lock
+    waitable = hasattr(wall, "wait_readable")
+    while not _stopped(svc, stop, max_ticks):
+        target = dl.next()
+        while True:  # wait for the deadline, reading what arrives meanwhile
+            now = wall.now()
+            if now >= target - SPIN_MARGIN_S:
+                break
+            fds = svc.fds()
+            if fds and waitable:
+                if wall.wait_readable(fds, target - SPIN_MARGIN_S):
+                    if svc.read_links(wall.now()) and lock is not None:
+                        lock.arrival(svc.fw.odom.wall_s, dl.t0_s)  # type: ignore[union-attr]
+            else:
+                wall.sleep_until(target - SPIN_MARGIN_S)
+        wall.sleep_until(target)
+        start = wall.now()
+        try:
+            svc.tick(start, start)
+        except Exception:
+            svc.counters.exceptions += 1
+            log.exception("tick failed")
+        end = wall.now()
+        svc.stats.record(start - target, end - start)
+        dl.after_tick(end)
+        if lock is not None and (delta := lock.correction()) is not None:
+            _shift_grid(dl, delta, wall.now())
+
+
+def _shift_grid(dl: Deadlines, delta: float, now: float) -> None:
+    """Move the grid by delta; never so that the next deadline is already past."""
+    if dl.next() + delta < now + SPIN_MARGIN_S:
+        delta += dl.period_s
+    dl.t0_s += delta
+
+
+def run_vehicle_clock(svc: Service, stop: Any = None, max_ticks: int | None = None) -> None:
+    wall = svc.wall
+    last_seq = svc.fw.odom_seq
+    last_wall_jobs = 0.0
+    waitable = hasattr(wall, "wait_readable")
+    while not _stopped(svc, stop, max_ticks):
+        fds = svc.fds()
+        if fds and waitable:
+            wall.wait_readable(fds, wall.now() + VEHICLE_POLL_S)
+        else:
+            wall.sleep_until(wall.now() + 0.001)
+        now = wall.now()
+        try:
+            svc.read_links(now)
+            if svc.fw.odom_seq != last_seq:
+                last_seq = svc.fw.odom_seq
+                t0 = time.perf_counter()
+                svc.counters.ticks += 1
+                svc.sched.run(svc.fw.odom.t_s, now)  # type: ignore[union-attr]
+                svc.flush()
+                svc.stats.record(0.0, time.perf_counter() - t0)
+                last_wall_jobs = now
+            elif now - last_wall_jobs > WALL_JOBS_S:
+                last_wall_jobs = now
+                svc.sched.run(math.nan, now, loop_jobs=False)
+                svc.flush()
+        except Exception:
+            svc.counters.exceptions += 1
+            log.exception("tick failed")
