@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.clock import SimClock
 from vfo_rt.memlink import MemoryLink as ByteLink
-from vfo_rt.memlink import encoder, hostile_inputs
+from vfo_rt.memlink import encoder, hostile_inputs, valid_frames
 from vfo_rt.mission import to_mission_item_int
 from vfo_rt.mission_files import builtin_mission, read_mission_file
 from vfo_rt.service import Service, ServiceConfig
@@ -58,19 +58,7 @@ def rig():
     return make_service()
 
 
-def valid_frames() -> list[bytes]:
-    msgs = [
-        mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, 8, 0, 0, 0, 3),
-        mav.MAVLink_param_request_list_message(1, 1),
-        mav.MAVLink_mission_request_list_message(1, 1, 0),
-        mav.MAVLink_param_set_message(1, 1, b"VFO_KP", 5.0, 9),
-        mav.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0),
-        mav.MAVLink_mission_count_message(1, 1, 3, 0),
-    ]
-    return [bytes(m.pack(GCS)) for m in msgs] + [bytes(msgs[0].pack(GCS, force_mavlink1=True))]
-
-
-VALID = valid_frames()
+VALID = valid_frames(GCS)
 
 
 @st.composite
