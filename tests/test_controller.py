@@ -165,3 +165,25 @@ def test_random_missions_complete_without_spin(pts, sgns, theta_n, start_th):
     th = np.array(r.trace["theta"])
     k_final = int(round(r.mission_time_s * 100))
     assert abs(th[-1] - th[k_final]) <= math.pi + 1e-3  # no full turn in the final stage
+
+
+def test_resync_after_a_gap_takes_the_nearest_branch():
+    """Odometry returns after an unseen turn: across the gap the yaw is taken on the branch
+    nearest theta_a, not unwrapped from the stale sample."""
+    p = paper_plan("SimA")
+    th, x, y = start_pose()
+    results = {}
+    for resync in (False, True):
+        c = VfoController(p)
+        for k in range(200):
+            u = c.step(k * 0.01, wrap_pi(th), x, y)
+            th, x, y = step_exact(th, x, y, *u, 0.01)
+        tha = c.status.theta_a_rad
+        c._th = tha + 2.0  # the last sample before the gap lagged theta_a by 2 rad
+        c._th_meas = wrap_pi(c._th)
+        if resync:
+            c.resync()
+        c.step(2.0, wrap_pi(tha - 2.5), x, y)  # turned -4.5 rad, unseen
+        results[resync] = c.status.theta_a_rad - c._th
+    assert abs(results[True] - 2.5) < 0.5  # the nearest branch: 2.5 rad to go
+    assert abs(results[False]) > math.pi  # plain unwrapping would turn the long way

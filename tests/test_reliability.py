@@ -92,12 +92,6 @@ def test_vehicle_cut_stops_the_rover_and_says_why(cut_result):
     assert "no simulator pose" not in problems and "not moving" not in problems, explain(res)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: after a vehicle-link outage the service disarms ('Disarmed: firmware link "
-    "lost', service.py job_vehicle_upkeep/_on_vehicle_connect -> _firmware_gone) and the "
-    "mission does not resume by itself when the link returns",
-)
 def test_vehicle_cut_mission_resumes_by_itself(cut_result):
     all_succeed(cut_result)
 

@@ -79,11 +79,13 @@ def test_service_carries_on_when_the_simulator_restarts(procs):
         assert gcs.wait_text(r"Reached waypoint #1 ", timeout=10)
         sim.terminate()
         sim.wait(5)
-        assert gcs.wait_text(r"Disarmed: firmware", timeout=5), gcs.statustexts
+        assert gcs.wait_text(r"Firmware link lost", timeout=5), gcs.statustexts
+        # same port again: the service reconnects by itself and asks for the streams again;
+        # the new process's clock starts at 0, so the service knows it rebooted and disarms
+        start_sim(procs, "--speedup", SPEEDUP, "--start", START, port=port)
+        assert gcs.wait_text(r"Disarmed: firmware", timeout=10), gcs.statustexts
         hb = gcs.recv(["HEARTBEAT"], 3, cond=lambda m: m.get_srcComponent() == 1)
         assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4
-        # same port again: the service reconnects by itself and asks for the streams again
-        start_sim(procs, "--speedup", SPEEDUP, "--start", START, port=port)
         deadline = time.monotonic() + 10
         while True:
             ack = gcs.arm()

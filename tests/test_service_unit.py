@@ -469,11 +469,13 @@ def test_firmware_reboot_disarms_and_a_new_start_carries_on(loaded: Rig):
     r.sim = new_vehicle((0.3, -3.0, 3.0))  # rebooted: clock back to 0, disarmed, HOLD
     r.veh.drop()
     r.tick(30)
-    assert not r.svc.armed
+    assert r.svc.armed and r.svc.odom_lost  # stopped, waiting: a drop alone is no reboot
     assert any("Firmware link lost" in t for t in r.texts())
     mark = len(r.fw_got)
     r.veh.come_back()
     r.tick(30)
+    assert not r.svc.armed  # its clock went back to 0: it rebooted
+    assert any("Disarmed: firmware restarted" in t for t in r.texts())
     asked = [m.param1 for m in r.fw_got[mark:] if m.get_type() == "COMMAND_LONG"
              and m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL]
     assert mav.MAVLINK_MSG_ID_ODOMETRY in asked  # streams asked for again

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import atan2, cos, hypot, isfinite, sin, sqrt
 
 from vfo_rt.planner import Plan, VfoInputError, check_gains
 
+PI = math.pi
 TWO_PI = 2.0 * math.pi
 PROFILE_PAPER = "paper"  # rho of (45)
 PROFILE_DECEL = "decel"  # u2 = min(U2, sqrt(2 a_dec ||e_N||)) cos(alpha) on the last segment
@@ -113,30 +115,41 @@ class VfoController:
     def __init__(self, plan: Plan, config: ControllerConfig | None = None, k1: float | None = None):
         cfg = config or ControllerConfig()
         check_gains(plan.kp, plan.eta, cfg.k1)
-        self.config = cfg
         self.status = Status()
-        self._k1 = cfg.k1
-        self._lim = cfg.limits
-        self._decel = cfg.profile == PROFILE_DECEL
+        self._apply_config(cfg)
         self._load_plan(plan)
         self.reset()
 
     def set_config(self, config: ControllerConfig) -> None:
         """New gains/profile/limits, effective from the next step (mission state is kept)."""
         check_gains(self.plan.kp, self.plan.eta, config.k1)
-        self.config = config
-        self._k1 = config.k1
-        self._lim = config.limits
-        self._decel = config.profile == PROFILE_DECEL
+        self._apply_config(config)
+
+    def _apply_config(self, cfg: ControllerConfig) -> None:
+        self.config = cfg
+        self._k1 = cfg.k1
+        self._decel = cfg.profile == PROFILE_DECEL
+        self._a_dec = cfg.a_dec_mps2
+        self._yaw_tol = cfg.yaw_tol_rad
+        lim = self._lim = cfg.limits
+        # The limits as plain floats for the per-step check (0 = off).
+        self._wmax = lim.omega_max_radps
+        self._vmax = lim.v_max_mps
+        self._wheel_max = lim.wheel_speed_max_mps if lim.wheel_active else 0.0
+        self._half_track = 0.5 * lim.track_width_m
 
     # -- mission state -----------------------------------------------------------------------
     def _load_plan(self, plan: Plan) -> None:
         self.plan = plan
         self._n = plan.n
-        # Per-segment tuples, index i-1: target, direction, eps, U2, cos/sin of theta_ti.
+        self._kp = plan.kp
+        # Per-segment tuples, index i-1: target, eta*sgn, sgn, eps, U2, cos/sin of theta_ti,
+        # "is the last segment", mission seq. step() unpacks the current one (self._cur).
+        n = plan.n
         self._seg = [
-            (w.x_m, w.y_m, float(w.sgn), w.eps_m, w.u2_mps, math.cos(th), math.sin(th), w.seq)
-            for w, th in zip(plan.waypoints, plan.theta_rad, strict=True)
+            (w.x_m, w.y_m, plan.eta * float(w.sgn), float(w.sgn), w.eps_m, w.u2_mps,
+             math.cos(th), math.sin(th), i == n, w.seq)
+            for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad, strict=True), start=1)
         ]
         self._theta_final = plan.theta_rad[-1]
 
@@ -146,14 +159,13 @@ class VfoController:
             raise VfoInputError(segment, f"segment must be in 1..{self._n}")
         self.status = Status()
         self.status.segment = segment
-        self._i = segment
         self._t0: float | None = None
         self._th_meas: float | None = None  # last measured (wrapped) yaw
         self._th = 0.0  # unwrapped yaw
         self._tha: float | None = None  # continuous theta_a
         self._px = self._py = math.nan  # last position (for the pass-through test)
         self._rho_n: float | None = None  # rho_N of (45), fixed when segment N starts
-        self._seg_start: tuple[float, float] | None = None
+        self._go_to(segment, None)
 
     def replace_plan(self, plan: Plan, segment: int) -> None:
         """Swap the plan while driving: continue toward `segment` of the new plan, keeping time."""
@@ -169,17 +181,33 @@ class VfoController:
         """Jump to `segment` (MAV_CMD_DO_SET_MISSION_CURRENT) from wherever the vehicle is."""
         if not 1 <= segment <= self._n:
             raise VfoInputError(segment, f"segment must be in 1..{self._n}")
-        self._i = segment
         self._rho_n = None
-        self._seg_start = None
+        self._go_to(segment, None)
         st = self.status
         st.segment, st.final_stage, st.complete = segment, False, False
+
+    def resync(self) -> None:
+        """After a gap in odometry: the vehicle may have turned by more than pi and moved
+        since the last sample, so neither the yaw unwrapping nor the pass-through test may
+        bridge the gap. The next step takes its yaw on the branch nearest theta_a."""
+        self._th_meas = None
+        self._px = self._py = math.nan
+
+    def _go_to(self, segment: int, start_xy: tuple[float, float] | None) -> None:
+        """Make `segment` the active one; start_xy is where it starts (None: the next pose)."""
+        self._i = segment
+        self._cur = self._seg[segment - 1]
+        self._seg_start = start_xy
+        self._seg_changed = True  # Status's segment end points are refreshed by the next step
 
     # -- the control law ---------------------------------------------------------------------
     def step(self, t_s: float, theta_rad: float, x_m: float, y_m: float) -> tuple[float, float]:
         """One control period: measured pose in, held command (u1 rad/s, u2 m/s) out."""
         st = self.status
-        if not (math.isfinite(theta_rad) and math.isfinite(x_m) and math.isfinite(y_m)):
+        # One isfinite() on the sum settles the usual case: it is finite only if all three are.
+        if not isfinite(theta_rad + x_m + y_m) and not (
+            isfinite(theta_rad) and isfinite(x_m) and isfinite(y_m)
+        ):
             # A bad sample is not a reason to move: stop until a good one arrives.
             st.u1_radps = st.u2_mps = 0.0
             return 0.0, 0.0
@@ -187,13 +215,15 @@ class VfoController:
             self._t0 = t_s
         st.t_s = t_s
         # Unwrap the measured yaw: successive samples differ by less than pi.
-        if self._th_meas is None:
-            th = theta_rad
+        th_meas = self._th_meas
+        if th_meas is None:  # first sample (or after resync): the branch nearest theta_a
+            tha0 = self._tha
+            th = theta_rad if tha0 is None else theta_rad + TWO_PI * round((tha0 - theta_rad) / TWO_PI)
         else:
-            d = theta_rad - self._th_meas
-            if d > math.pi:
+            d = theta_rad - th_meas
+            if d > PI:
                 d -= TWO_PI
-            elif d < -math.pi:
+            elif d < -PI:
                 d += TWO_PI
             th = self._th + d
         self._th_meas = theta_rad
@@ -204,50 +234,46 @@ class VfoController:
         if st.final_stage:
             return self._final(theta_rad)
 
-        i = self._i
-        seg = self._seg
-        xt, yt, sgn, eps, u2c, gtx, gty, _seq = seg[i - 1]
+        xt, yt, ks, sgn, eps, u2c, gtx, gty, last, _seq = self._cur
         ex = xt - x_m
         ey = yt - y_m
-        ne = math.hypot(ex, ey)
-        # Switching (26). Also counts a way-point whose eps-disc was crossed between samples.
-        while ne <= eps or self._crossed(xt, yt, eps, ne, x_m, y_m):
-            st.passed.append((i, _seq, t_s - self._t0))
-            if i >= self._n:
-                st.final_stage = True
-                st.e_norm_m = ne
-                self._px, self._py = x_m, y_m
+        ne = hypot(ex, ey)
+        # Switching (26). Also counts a way-point whose eps-disc was crossed between samples;
+        # the cheap reject of _crossed() is inlined (NaN before the first sample compares False).
+        dx = x_m - self._px
+        dy = y_m - self._py
+        dd = dx * dx + dy * dy
+        if ne <= eps or (dd > 0.0 and ne <= eps + sqrt(dd)
+                         and self._crossed(xt, yt, eps, ne, x_m, y_m)):
+            if not self._pass(t_s, x_m, y_m, ne):
                 return self._final(theta_rad)
-            self._seg_start = (xt, yt)
-            i += 1
-            self._i = st.segment = i
-            xt, yt, sgn, eps, u2c, gtx, gty, _seq = seg[i - 1]
+            xt, yt, ks, sgn, eps, u2c, gtx, gty, last, _seq = self._cur
             ex = xt - x_m
             ey = yt - y_m
-            ne = math.hypot(ex, ey)
-        self._px, self._py = x_m, y_m
+            ne = hypot(ex, ey)
+        self._px = x_m
+        self._py = y_m
 
-        k = self.plan.eta * sgn * ne
-        kp = self.plan.kp
+        kp = self._kp
+        k = ks * ne  # eta sgn ||e||
         h2 = kp * ex - k * gtx  # (20)-(21)
         h3 = kp * ey - k * gty
         nh2 = h2 * h2 + h3 * h3
-        nh = math.sqrt(nh2)
-        a = math.atan2(sgn * h3, sgn * h2)  # (22), made continuous below
+        nh = sqrt(nh2)
+        a = atan2(sgn * h3, sgn * h2)  # (22), made continuous below
         tha = self._tha
         if tha is None:
-            tha = a + TWO_PI * round((th - a) / TWO_PI)
-        else:
-            tha = a + TWO_PI * round((tha - a) / TWO_PI)
+            tha = th
+        tha = a + TWO_PI * round((tha - a) / TWO_PI)
         self._tha = tha
 
-        c = math.cos(th)
-        s = math.sin(th)
+        c = cos(th)
+        s = sin(th)
         gh = c * h2 + s * h3  # g2(theta)^T h = ||h|| cos(alpha)
-        if i < self._n:
+        if not last:
             u2 = u2c * gh / nh  # (34)
         elif self._decel:
-            u2 = min(u2c, math.sqrt(2.0 * self.config.a_dec_mps2 * ne)) * gh / nh
+            u2 = min(u2c, sqrt(2.0 * self._a_dec * ne)) * gh / nh
         else:
             if self._rho_n is None:
                 self._rho_n = u2c / nh  # (45): rho_N = U2 / ||h_N(tau_(N-1))||
@@ -256,18 +282,46 @@ class VfoController:
         qdx = c * u2
         qdy = s * u2
         vd = k * (ex * qdx + ey * qdy) / (ne * ne)  # -eta sgn (e^T e'/||e||) with e' = -q*'
-        h2d = -kp * qdx + vd * gtx
-        h3d = -kp * qdy + vd * gty
+        h2d = vd * gtx - kp * qdx
+        h3d = vd * gty - kp * qdy
         thad = (h3d * h2 - h2d * h3) / nh2
         u1 = self._k1 * (tha - th) + thad  # (28)
 
-        u1, u2 = self._limit(u1, u2)
         st.theta_a_rad = tha
         st.e_norm_m = ne
-        st._c, st._s, st._h2, st._h3, st._x, st._y = c, s, h2, h3, x_m, y_m
-        st._ax, st._ay = self._seg_start
-        st._bx, st._by = xt, yt
-        return u1, u2
+        st._c = c
+        st._s = s
+        st._h2 = h2
+        st._h3 = h3
+        st._x = x_m
+        st._y = y_m
+        if self._seg_changed:
+            self._seg_changed = False
+            st._ax, st._ay = self._seg_start
+            st._bx = xt
+            st._by = yt
+        return self._limit(u1, u2)
+
+    def _pass(self, t_s: float, x: float, y: float, ne: float) -> bool:
+        """The active way-point was reached: record it and make the next one active, as many
+        as this move reached. False when it was way-point N (the final stage begins)."""
+        st = self.status
+        i = self._i
+        while True:
+            xt, yt, _ks, _sgn, eps, *_, seq = self._cur
+            st.passed.append((i, seq, t_s - self._t0))  # type: ignore[operator]
+            if i >= self._n:
+                st.final_stage = True
+                st.e_norm_m = ne
+                self._px, self._py = x, y
+                return False
+            i += 1
+            st.segment = i
+            self._go_to(i, (xt, yt))
+            xt, yt, _ks, _sgn, eps, *_ = self._cur
+            ne = hypot(xt - x, yt - y)
+            if not (ne <= eps or self._crossed(xt, yt, eps, ne, x, y)):
+                return True
 
     def _crossed(self, xt: float, yt: float, eps: float, ne: float, x: float, y: float) -> bool:
         """Did the straight move from the last sample to this one pass within eps of the target?"""
@@ -287,7 +341,7 @@ class VfoController:
         st = self.status
         err = self._theta_final - theta_meas
         err -= TWO_PI * round(err / TWO_PI)
-        if abs(err) <= self.config.yaw_tol_rad:
+        if abs(err) <= self._yaw_tol:
             st.complete = True
         u1, u2 = self._limit(self._k1 * err, 0.0)
         st.theta_a_rad = self._th + err
@@ -295,25 +349,24 @@ class VfoController:
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
         """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""
-        lim = self._lim
         scale = 1.0
         which = LIMIT_NONE
-        if lim.omega_max_radps > 0.0:
-            r = abs(u1) / lim.omega_max_radps
+        if self._wmax > 0.0:
+            r = abs(u1) / self._wmax
             if r > scale:
                 scale, which = r, LIMIT_YAW_RATE
-        if lim.v_max_mps > 0.0:
-            r = abs(u2) / lim.v_max_mps
+        if self._vmax > 0.0:
+            r = abs(u2) / self._vmax
             if r > scale:
                 scale, which = r, LIMIT_SPEED
-        if lim.track_width_m > 0.0 and lim.wheel_speed_max_mps > 0.0:
-            r = (abs(u2) + 0.5 * lim.track_width_m * abs(u1)) / lim.wheel_speed_max_mps
+        if self._wheel_max > 0.0:
+            r = (abs(u2) + self._half_track * abs(u1)) / self._wheel_max
             if r > scale:
                 scale, which = r, LIMIT_WHEEL
+        st = self.status
         if which:
             u1 /= scale
             u2 /= scale
-        st = self.status
         st.limit = which
         st.u1_radps = u1
         st.u2_mps = u2

@@ -467,8 +467,11 @@ class Service:
 
     # ---- links -------------------------------------------------------------------------
     def _on_vehicle_connect(self) -> None:
+        # A link that comes back is not a reboot: the firmware's clock going backwards or its
+        # heartbeat showing it disarmed say that (firmware events). Until then the mission
+        # stays armed and resumes when odometry flows again.
         if self._veh_ever_connected:
-            self._firmware_gone("firmware link re-established")
+            self._outbox += statustext(SEV_INFO, "Firmware link back")
         self._veh_ever_connected = self._veh_connected = True
         log.info("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz))
@@ -680,6 +683,8 @@ class Service:
             self._outbox += statustext(SEV_CRIT, f"Odometry lost (> {tmo:g} s): stopped")
         elif not stale and self.odom_lost:
             self.odom_lost = False
+            if self.ctl is not None:
+                self.ctl.resync()  # the rover may have moved and turned during the gap
             text = "Odometry back: resuming" if self.driving else "Odometry back"
             self._outbox += statustext(SEV_INFO, text)
         if (int(self.params.get("FS_GCS_ENABLE")) == 1 and self._gcs_seen_wall is not None
@@ -696,8 +701,9 @@ class Service:
             self._on_fw_events()
         connected = self.vehicle.connected
         if self._veh_connected and not connected:
-            self._outbox += statustext(SEV_WARN, "Firmware link lost")
-            self._firmware_gone("firmware link lost")
+            # The odometry failsafe has stopped the controller; the firmware's guided timeout
+            # stops the rover. Stay armed so the mission resumes when the link returns.
+            self._outbox += statustext(SEV_WARN, "Firmware link lost: waiting for it")
         self._veh_connected = connected
         if connected and (self.fw.odom is None or self.odom_lost):
             # No odometry: (re)ask for the streams, e.g. after the firmware restarted.
