@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -45,6 +46,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="comma-separated ground-station system ids allowed to change state")
     p.add_argument("--signing-key", type=Path, default=None,
                    help="32-byte MAVLink 2 signing key file for the ground-station links")
+    p.add_argument("--realtime", type=int, nargs="?", const=50, default=None, metavar="PRIO",
+                   help="run the loop under SCHED_FIFO at PRIO (default 50; needs root or "
+                        "CAP_SYS_NICE, else a warning and normal scheduling)")
     p.add_argument("--no-phase-lock", action="store_true",
                    help="wall clock: keep the tick grid where it started instead of placing "
                         "ticks just after odometry arrivals")
@@ -111,11 +115,24 @@ def cmd_run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     print(f"vfo-rt run: vehicle {args.vehicle}, gcs {', '.join(args.gcs or ['udpout:127.0.0.1:14550'])}, "
           f"{svc.rate_hz:g} Hz, clock {args.clock}", flush=True)
+    if args.realtime is not None:
+        _go_realtime(args.realtime)  # after the service's helper threads have started
     try:
         svc.run(stop)
     finally:
         svc.close()
     return 0
+
+
+def _go_realtime(prio: int) -> None:
+    """SCHED_FIFO for this thread only: on a busy computer the scheduler otherwise lets the
+    loop wait behind other processes (p99.9 of the deadline error ~1.7 ms -> ~0.6 ms)."""
+    try:
+        lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(lo, min(hi, prio))))
+        logging.getLogger("vfo_rt.run").info("SCHED_FIFO priority %d", max(lo, min(hi, prio)))
+    except (AttributeError, OSError) as exc:
+        logging.getLogger("vfo_rt.run").warning("--realtime refused (%s): normal scheduling", exc)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

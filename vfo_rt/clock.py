@@ -37,7 +37,7 @@ class WallClock:
     may wake us late by ~50-100 us), then busy-wait the rest, which costs a little CPU per tick
     but makes the tick start precise."""
 
-    def __init__(self, spin_s: float = 0.0003) -> None:
+    def __init__(self, spin_s: float = 0.00015) -> None:
         self.spin_s = spin_s
 
     def now(self) -> float:
@@ -52,20 +52,17 @@ class WallClock:
             pass
 
     def wait_readable(self, fds: Sequence[int], t_s: float) -> list[int]:
-        """Wait until t_s, returning early with the fds that became readable.
+        """Block in select() until t_s, returning early with the fds that became readable.
 
-        The spin at the end does not watch the fds: data arriving in the last spin_s is read by
-        the tick itself. fds must be < FD_SETSIZE (select()); the service has a handful.
+        No busy-wait here: a loop that needs a precise deadline follows with sleep_until(),
+        which spins only its last spin_s. fds must be < FD_SETSIZE (the service has a handful).
         """
+        timeout = max(t_s - time.monotonic(), 0.0)
         if not fds:
-            self.sleep_until(t_s)
+            time.sleep(timeout)
             return []
-        timeout = t_s - self.spin_s - time.monotonic()
-        ready, _, _ = select.select(fds, (), (), max(timeout, 0.0))
-        if ready:
-            return ready
-        self.sleep_until(t_s)
-        return []
+        ready, _, _ = select.select(fds, (), (), timeout)
+        return ready
 
 
 class SimClock:

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("vfo_rt.loop")
 
-SPIN_MARGIN_S = 0.0003  # the last stretch before a deadline is spun, not slept (precision)
+SPIN_MARGIN_S = 0.00015  # the last stretch before a deadline is spun, not slept (precision)
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
 WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
 

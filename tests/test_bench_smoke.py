@@ -1,0 +1,56 @@
+"""The benchmark command runs and prints its table (tiny sizes: this checks code paths, not
+timings; the figures themselves come from `python -m tools.bench`)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tools.bench import main, table
+from tools.bench_common import Row, at_most
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_table_marks_pass_and_miss() -> None:
+    rows = [Row("fast thing", 1.0, "ms", 2.0, "naive", at_most(1.5, "<= 1.5")),
+            Row("slow thing", 3.0, "ms", 2.0, "naive", at_most(1.5, "<= 1.5")),
+            Row("info only", 5.0, "x")]
+    text = table(rows)
+    lines = text.splitlines()
+    assert [c.strip() for c in lines[0].split(" | ")] == [
+        "figure", "value", "baseline", "ratio", "target", "result"]
+    assert "PASS" in lines[2] and "0.5" in lines[2]
+    assert "MISS" in lines[3] and "1.5" in lines[3]
+    assert lines[4].rstrip().endswith("-")
+
+
+def test_in_process_benchmarks_print_the_table(capsys) -> None:
+    assert main(["--tiny", "--only", "controller,planner,simulate"]) == 0
+    out = capsys.readouterr().out
+    assert "figure" in out and "result" in out
+    for fig in ("controller.step", "planner.plan", "simulate()"):
+        assert fig in out
+    assert "MISS (" in out or "all figures with a target PASS" in out
+
+
+def test_process_benchmark_as_json() -> None:
+    # A real `vfo-rt run` process and the bare responder, through the command line.
+    p = subprocess.run([sys.executable, "-m", "tools.bench", "--tiny", "--only", "mission",
+                        "--json"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    figs = [r["figure"] for r in out["rows"]]
+    assert any("mission upload" in f for f in figs)
+    assert all(r["value"] > 0 for r in out["rows"])
+    assert out["machine"]["nproc"]
+
+
+def test_unknown_benchmark_is_refused(capsys) -> None:
+    try:
+        main(["--only", "nope"])
+    except SystemExit as e:
+        assert e.code == 2
+    assert "unknown benchmark" in capsys.readouterr().err

@@ -1,0 +1,185 @@
+"""End to end in lockstep: SimA through the real vfo-sim and vfo-rt processes over MAVLink.
+
+vfo-sim --lockstep steps its plant one ODOMETRY period (20 ms) only once the setpoint answering
+the last sample came back, so the run goes as fast as the round trip sim -> service -> sim
+allows. Speed = simulated time from AUTO to the last way-point (tau_N, from the service's
+STATUSTEXT) over the wall time between our AUTO command's ACK and that STATUSTEXT.
+Baseline: simulate() in this process at the same 50 Hz, no MAVLink.
+
+With profile=True both processes also run under cProfile (a separate, slower run) and the
+notes say where their wall time goes.
+"""
+
+from __future__ import annotations
+
+import pstats
+import re
+import signal
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tools.bench_common import (
+    BenchConfig,
+    Procs,
+    Result,
+    Row,
+    at_least,
+    free_port,
+    median,
+    processes,
+    sima_items,
+    start_sim,
+)
+from tools.bench_profile import describe
+
+RATE_HZ = 50.0
+MODE_AUTO = 10
+
+
+class Gcs:
+    """A bare ground station: commands, parameter writes, STATUSTEXT with arrival times."""
+
+    def __init__(self, port: int) -> None:
+        from vfo_rt import mission_client
+
+        self.conn = mission_client.connect(f"udpout:127.0.0.1:{port}")
+        self.texts: list[tuple[float, str]] = []
+        if mission_client.wait_heartbeat(self.conn, 1, timeout_s=20.0) is None:
+            raise RuntimeError("no heartbeat from vfo-rt")
+        self.conn.target_system, self.conn.target_component = 1, 1
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def recv(self, types: list[str], timeout: float, cond: Any = None) -> Any:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            m = self.conn.recv_match(blocking=True, timeout=min(left, 0.01))
+            if m is None:
+                continue
+            t = m.get_type()
+            if t == "STATUSTEXT":
+                self.texts.append((time.monotonic(), str(m.text)))
+            if t in types and (cond is None or cond(m)):
+                return m
+        return None
+
+    def command(self, cmd: int, *params: float) -> Any:
+        p = [*params] + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        ack = self.recv(["COMMAND_ACK"], 5.0, lambda m: m.command == cmd)
+        if ack is None or ack.result != 0:
+            raise RuntimeError(f"command {cmd} refused: {ack}")
+        return ack
+
+    def set_param(self, name: str, value: float) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+
+        self.conn.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
+        if self.recv(["PARAM_VALUE"], 5.0, lambda m: m.param_id.rstrip("\x00") == name) is None:
+            raise RuntimeError(f"no PARAM_VALUE for {name}")
+
+    def wait_text(self, pattern: str, timeout: float) -> tuple[float, re.Match]:
+        rx = re.compile(pattern)
+        seen = 0
+        deadline = time.monotonic() + timeout
+        while True:
+            for t, text in self.texts[seen:]:
+                if m := rx.search(text):
+                    return t, m
+            seen = len(self.texts)
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no STATUSTEXT matching {pattern!r}: {self.texts}")
+            self.recv(["STATUSTEXT"], 0.05)
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, s."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _ctx_switches(pid: int) -> int:
+    n = 0
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.endswith("ctxt_switches:") or "ctxt_switches:" in line:
+            n += int(line.split()[1])
+    return n
+
+
+def fly_sima(procs: Procs, profile_dir: Path | None = None) -> dict[str, float]:
+    """One lockstep SimA flight; returns speed and per-process CPU."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from vfo_rt import mission_client
+
+    def prof(name: str) -> list[str]:
+        return ["-m", "tools.bench_profile", str(profile_dir / name)] if profile_dir else []
+
+    sim, port = start_sim(procs, "--lockstep", f"--odom-rate={RATE_HZ:g}", prefix=prof("sim.prof"))
+    gport = free_port()
+    svc = procs.start([*prof("svc.prof"), "-m", "vfo_rt.cli", "run", "--vehicle",
+                       f"tcp:127.0.0.1:{port}", "--gcs", f"udpin:127.0.0.1:{gport}",
+                       "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}", "--no-state"])
+    gcs = Gcs(gport)
+    try:
+        gcs.set_param("VFO_PROFILE", 0)  # the paper's speed profile (45), as simulate() uses
+        mission_client.upload(gcs.conn, sima_items())
+        gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        cpu0 = {"sim": _cpu_s(sim.pid), "svc": _cpu_s(svc.pid)}
+        ctx0 = {"sim": _ctx_switches(sim.pid), "svc": _ctx_switches(svc.pid)}
+        if profile_dir:
+            for p in (sim, svc):
+                p.send_signal(signal.SIGUSR1)  # tools.bench_profile: start profiling
+        gcs.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_AUTO)
+        t0 = time.monotonic()
+        n_wp = sum(1 for it in sima_items() if it.seq > 0)
+        t1, m = gcs.wait_text(rf"Reached waypoint #{n_wp} at ([\d.]+) s", timeout=120.0)
+        wall = t1 - t0
+        if profile_dir:
+            for p in (sim, svc):
+                p.send_signal(signal.SIGUSR1)  # stop profiling
+        cpu = {k: _cpu_s(p.pid) - cpu0[k] for k, p in (("sim", sim), ("svc", svc))}
+        ctx = {k: _ctx_switches(p.pid) - ctx0[k] for k, p in (("sim", sim), ("svc", svc))}
+        sim_s = float(m.group(1))
+    finally:
+        gcs.close()
+        procs.stop(svc)
+        procs.stop(sim)
+    return {"speed": sim_s / wall, "sim_s": sim_s, "wall_s": wall, "sim_cpu_s": cpu["sim"],
+            "svc_cpu_s": cpu["svc"], "steps": sim_s * RATE_HZ, "sim_ctx": ctx["sim"],
+            "svc_ctx": ctx["svc"]}
+
+
+def bench_lockstep(cfg: BenchConfig) -> Result:
+    from tools.bench_control import sima_sim_speed
+
+    runs = 1 if cfg.quick else 3
+    flights = []
+    for _ in range(runs):
+        with processes() as procs:
+            flights.append(fly_sima(procs))
+    speed = median([f["speed"] for f in flights])
+    f = sorted(flights, key=lambda f: f["speed"])[len(flights) // 2]
+    base = median([sima_sim_speed(RATE_HZ)[0] for _ in range(3)])
+    res = Result([Row("lockstep SimA 50 Hz via vfo-sim + vfo-rt, sim s per wall s", speed, "x",
+                      base, "in-process simulate()", at_least(50.0, ">= 50x"))])
+    per_step_ms = f["wall_s"] / f["steps"] * 1e3
+    res.notes.append(
+        f"lockstep: median of {runs}; {f['sim_s']:.2f} sim s in {f['wall_s']:.2f} wall s = "
+        f"{per_step_ms:.3f} ms per 20 ms step; CPU per step: sim {f['sim_cpu_s'] / f['steps'] * 1e3:.3f}"
+        f" ms, service {f['svc_cpu_s'] / f['steps'] * 1e3:.3f} ms; context switches per step: "
+        f"sim {f['sim_ctx'] / f['steps']:.1f}, service {f['svc_ctx'] / f['steps']:.1f}")
+    if not cfg.quick:
+        with processes() as procs, tempfile.TemporaryDirectory() as tmp:
+            pf = fly_sima(procs, Path(tmp))
+            for name, who in (("svc", "vfo-rt"), ("sim", "vfo-sim")):
+                st = pstats.Stats(str(Path(tmp) / f"{name}.prof"))
+                parts = describe(st, per=pf["steps"], unit="us/step")
+                res.notes.append(f"lockstep CPU profile of {who} (cProfile, {pf['speed']:.1f}x "
+                                 f"while profiled): {parts}")
+    return res
