@@ -25,12 +25,10 @@ from tools.bench_common import (
 )
 from vfo_rt.controller import (
     LIMIT_NONE,
-    LIMIT_SPEED,
-    LIMIT_WHEEL,
-    LIMIT_YAW_RATE,
     ControllerConfig,
     Limits,
     VfoController,
+    scale_to_limits,
 )
 from vfo_rt.planner import Waypoint, plan
 from vfo_rt.simulation import simulate
@@ -142,24 +140,9 @@ class PurePursuit:
         return self._limit(u2 * kappa, u2)
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
-        scale = 1.0
-        which = LIMIT_NONE
-        if self._wmax > 0.0:
-            r = abs(u1) / self._wmax
-            if r > scale:
-                scale, which = r, LIMIT_YAW_RATE
-        if self._vmax > 0.0:
-            r = abs(u2) / self._vmax
-            if r > scale:
-                scale, which = r, LIMIT_SPEED
-        if self._wheel_max > 0.0:
-            r = (abs(u2) + self._half_track * abs(u1)) / self._wheel_max
-            if r > scale:
-                scale, which = r, LIMIT_WHEEL
+        u1, u2, which = scale_to_limits(u1, u2, self._wmax, self._vmax, self._half_track,
+                                        self._wheel_max)
         st = self.status
-        if which:
-            u1 /= scale
-            u2 /= scale
         st.limit = which
         st.u1_radps = u1
         st.u2_mps = u2

@@ -349,25 +349,34 @@ class VfoController:
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
         """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""
-        scale = 1.0
-        which = LIMIT_NONE
-        if self._wmax > 0.0:
-            r = abs(u1) / self._wmax
-            if r > scale:
-                scale, which = r, LIMIT_YAW_RATE
-        if self._vmax > 0.0:
-            r = abs(u2) / self._vmax
-            if r > scale:
-                scale, which = r, LIMIT_SPEED
-        if self._wheel_max > 0.0:
-            r = (abs(u2) + self._half_track * abs(u1)) / self._wheel_max
-            if r > scale:
-                scale, which = r, LIMIT_WHEEL
+        u1, u2, which = scale_to_limits(u1, u2, self._wmax, self._vmax, self._half_track,
+                                        self._wheel_max)
         st = self.status
-        if which:
-            u1 /= scale
-            u2 /= scale
         st.limit = which
         st.u1_radps = u1
         st.u2_mps = u2
         return u1, u2
+
+
+def scale_to_limits(u1: float, u2: float, wmax: float, vmax: float, half_track: float,
+                    wheel_max: float) -> tuple[float, float, int]:
+    """(u1, u2) divided by the one factor that brings |u1| <= wmax, |u2| <= vmax and the
+    wheel speeds |u2| + half_track |u1| <= wheel_max (0 = that limit off); and which limit
+    set the factor (LIMIT_*). One common factor keeps the curvature u1/u2, so the path."""
+    scale = 1.0
+    which = LIMIT_NONE
+    if wmax > 0.0:
+        r = abs(u1) / wmax
+        if r > scale:
+            scale, which = r, LIMIT_YAW_RATE
+    if vmax > 0.0:
+        r = abs(u2) / vmax
+        if r > scale:
+            scale, which = r, LIMIT_SPEED
+    if wheel_max > 0.0:
+        r = (abs(u2) + half_track * abs(u1)) / wheel_max
+        if r > scale:
+            scale, which = r, LIMIT_WHEEL
+    if which:
+        return u1 / scale, u2 / scale, which
+    return u1, u2, which
