@@ -91,7 +91,7 @@ class Runner:
         """Poll input and handle it; in lockstep stop right after the awaited setpoint."""
         msgs, joined = self.io.poll()
         self._inbox.extend(msgs)
-        if self.clock.lockstep:
+        if self.clock.lockstep and joined:  # a newcomer gets the sample being waited on
             pending = self.v.pending_odometry()
             for peer in joined if pending is not None else ():
                 self.io.send([pending], to=peer)
