@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from vfo_rt import mission_client
@@ -69,28 +70,35 @@ def cmd_upload(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
-    try:
-        mission_client.upload(conn, items, progress=_progress("uploading"), **_target(args))
-    except mission_client.MissionTransferError as exc:
-        _error(str(exc))
+    if _transfer(conn, mission_client.upload, items, progress=_progress("uploading"),
+                 **_target(args)) is _FAILED:
         return 1
-    finally:
-        conn.close()
     print(f"uploaded {len(items)} items to system {args.target_system}", file=sys.stderr)
     return 0
+
+
+_FAILED = object()
+
+
+def _transfer(conn: Any, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """Run one mission transfer on `conn` and close it; _FAILED (after saying why) on error."""
+    try:
+        return fn(conn, *args, **kwargs)
+    except mission_client.MissionTransferError as exc:
+        _error(str(exc))
+        return _FAILED
+    finally:
+        conn.close()
 
 
 def cmd_download(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
-    try:
-        items = mission_client.download(conn, progress=_progress("downloading"), **_target(args))
-    except mission_client.MissionTransferError as exc:
-        _error(str(exc))
+    items = _transfer(conn, mission_client.download, progress=_progress("downloading"),
+                      **_target(args))
+    if items is _FAILED:
         return 1
-    finally:
-        conn.close()
     if args.file is None:
         sys.stdout.write(format_wpl(items))
         return 0
@@ -107,13 +115,8 @@ def cmd_clear(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
-    try:
-        mission_client.clear(conn, **_target(args))
-    except mission_client.MissionTransferError as exc:
-        _error(str(exc))
+    if _transfer(conn, mission_client.clear, **_target(args)) is _FAILED:
         return 1
-    finally:
-        conn.close()
     print(f"cleared the mission of system {args.target_system}", file=sys.stderr)
     return 0
 

@@ -112,7 +112,7 @@ class Status:
 class VfoController:
     """Drives a unicycle through a Plan. Call step() at a fixed period."""
 
-    def __init__(self, plan: Plan, config: ControllerConfig | None = None, k1: float | None = None):
+    def __init__(self, plan: Plan, config: ControllerConfig | None = None) -> None:
         cfg = config or ControllerConfig()
         check_gains(plan.kp, plan.eta, cfg.k1)
         self.status = Status()

@@ -19,7 +19,7 @@ import math
 import os
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from vfo_rt import firmware as fwe
 from vfo_rt import gcs_telemetry as tm
 from vfo_rt.clock import Clock, Deadlines, LoopStats, WallClock
 from vfo_rt.commands import CommandServer, Result
-from vfo_rt.controller import LIMIT_NONE, ControllerConfig, Limits, VfoController
+from vfo_rt.controller import ControllerConfig, Limits, VfoController
 from vfo_rt.firmware import FirmwareSide
 from vfo_rt.links import Link
 from vfo_rt.mission import MissionItem
@@ -82,7 +82,6 @@ class ServiceConfig:
     gcs_allow: frozenset[int] | None = None  # ground-station system ids allowed to write
     control_log: Path | None = None  # per-tick controller internals, JSON lines
     phase_lock: bool = True  # wall clock: place ticks just after odometry arrivals
-    stats_interval_s: float = 10.0
 
 
 @dataclass
@@ -94,7 +93,6 @@ class Counters:
     gcs_refused: int = 0
     bad_frames: int = 0
     exceptions: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class Service:
@@ -861,4 +859,4 @@ def default_state_dir() -> Path:
     return Path(base) / "vfo-rt"
 
 
-__all__ = ["Service", "ServiceConfig", "default_state_dir", "LIMIT_NONE"]
+__all__ = ["Service", "ServiceConfig", "default_state_dir"]
