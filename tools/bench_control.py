@@ -1,16 +1,24 @@
 """The pure maths: controller step, planner, in-process simulation.
 
-The controller's baseline is `PurePursuit`, a plain pure-pursuit follower written here in the
-same style as the VFO controller and doing the same per-step output work (a Status record
-updated in place, the same common-factor limit scaling), so the ratio compares the laws.
+The controller's baseline is `tools.pure_pursuit.PurePursuit`, run as Python. The service runs
+the controller compiled with mypyc, so a what-if row also times a mypyc-compiled copy of the
+baseline (compiled into a temporary folder for the run), and one times the controller's own
+source as Python: the laws compared like for like, both ways.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 import tracemalloc
-from math import atan2, hypot, isfinite, sin, sqrt
+from pathlib import Path
+from types import ModuleType
 
 from tools.bench_common import (
     SIMA_START,
@@ -23,13 +31,15 @@ from tools.bench_common import (
     repeat_interleaved,
     sima_plan,
 )
+from tools.pure_pursuit import PurePursuit
 from vfo_rt.controller import (
-    LIMIT_NONE,
+    IMPLEMENTATION,
+    IMPLEMENTATION_NOTE,
     ControllerConfig,
     Limits,
     VfoController,
-    scale_to_limits,
 )
+from vfo_rt.native import load_python_controller
 from vfo_rt.planner import Waypoint, plan
 from vfo_rt.simulation import simulate
 from vfo_rt.unicycle import step_exact, wrap_pi
@@ -37,116 +47,27 @@ from vfo_rt.unicycle import step_exact, wrap_pi
 Pose = tuple[float, float, float, float]  # t, theta (wrapped), x, y
 
 
-class PursuitStatus:
-    """What the last pure-pursuit step saw and did (the counterpart of controller.Status)."""
-
-    __slots__ = ("t_s", "segment", "alpha_rad", "curvature", "e_norm_m", "u1_radps", "u2_mps",
-                 "limit", "final_stage", "complete", "passed", "_lx", "_ly", "_x", "_y")
-
-    def __init__(self) -> None:
-        self.t_s = 0.0
-        self.segment = 1
-        self.alpha_rad = self.curvature = self.e_norm_m = 0.0
-        self.u1_radps = self.u2_mps = 0.0
-        self.limit = LIMIT_NONE
-        self.final_stage = self.complete = False
-        self.passed: list[tuple[int, float]] = []
-        self._lx = self._ly = self._x = self._y = 0.0
-
-
-class PurePursuit:
-    """Pure pursuit along the straight segments start -> way-point 1 -> ... -> way-point N.
-
-    Lookahead point: the projection of the position on the active segment moved L along it,
-    clamped to the segment's end; curvature 2 sin(alpha) / distance to that point; speed U2,
-    slowed linearly over the last L to the final way-point; way-point i is passed within eps
-    or once the projection is beyond it.
-    """
-
-    def __init__(self, start_xy: tuple[float, float], waypoints: list[tuple[float, float]],
-                 lookahead_m: float, u2_mps: float, eps_m: float, limits: Limits) -> None:
-        self._pts = [start_xy, *waypoints]
-        self._n = len(waypoints)
-        self._lookahead = lookahead_m
-        self._u2 = u2_mps
-        self._eps = eps_m
-        self._wmax = limits.omega_max_radps
-        self._vmax = limits.v_max_mps
-        self._wheel_max = limits.wheel_speed_max_mps if limits.wheel_active else 0.0
-        self._half_track = 0.5 * limits.track_width_m
-        self.status = PursuitStatus()
-        self._i = 1
-        self._t0: float | None = None
-
-    def step(self, t_s: float, theta_rad: float, x_m: float, y_m: float) -> tuple[float, float]:
-        st = self.status
-        if not (isfinite(theta_rad) and isfinite(x_m) and isfinite(y_m)):
-            st.u1_radps = st.u2_mps = 0.0
-            return 0.0, 0.0
-        if self._t0 is None:
-            self._t0 = t_s
-        st.t_s = t_s
-        if st.final_stage:
-            return self._limit(0.0, 0.0)
-        i = self._i
-        ax, ay = self._pts[i - 1]
-        bx, by = self._pts[i]
-        dx = bx - ax
-        dy = by - ay
-        d2 = dx * dx + dy * dy
-        proj = ((x_m - ax) * dx + (y_m - ay) * dy) / d2
-        ne = hypot(bx - x_m, by - y_m)
-        while ne <= self._eps or proj >= 1.0:  # way-point i passed
-            st.passed.append((i, t_s - self._t0))
-            if i >= self._n:
-                st.final_stage = st.complete = True
-                st.e_norm_m = ne
-                return self._limit(0.0, 0.0)
-            i += 1
-            self._i = st.segment = i
-            ax, ay = bx, by
-            bx, by = self._pts[i]
-            dx = bx - ax
-            dy = by - ay
-            d2 = dx * dx + dy * dy
-            proj = ((x_m - ax) * dx + (y_m - ay) * dy) / d2
-            ne = hypot(bx - x_m, by - y_m)
-        s = proj + self._lookahead / sqrt(d2)
-        if s >= 1.0:
-            lx, ly = bx, by
-        else:
-            if s < 0.0:
-                s = 0.0
-            lx = ax + s * dx
-            ly = ay + s * dy
-        px = lx - x_m
-        py = ly - y_m
-        alpha = atan2(py, px) - theta_rad
-        if alpha > math.pi:
-            alpha -= 2.0 * math.pi
-        elif alpha < -math.pi:
-            alpha += 2.0 * math.pi
-        kappa = 2.0 * sin(alpha) / hypot(px, py)  # 2 sin(alpha) / L
-        u2 = self._u2
-        if i == self._n and ne < self._lookahead:
-            u2 *= ne / self._lookahead
-        st.alpha_rad = alpha
-        st.curvature = kappa
-        st.e_norm_m = ne
-        st._lx = lx
-        st._ly = ly
-        st._x = x_m
-        st._y = y_m
-        return self._limit(u2 * kappa, u2)
-
-    def _limit(self, u1: float, u2: float) -> tuple[float, float]:
-        u1, u2, which = scale_to_limits(u1, u2, self._wmax, self._vmax, self._half_track,
-                                        self._wheel_max)
-        st = self.status
-        st.limit = which
-        st.u1_radps = u1
-        st.u2_mps = u2
-        return u1, u2
+def compiled_pursuit(workdir: Path) -> tuple[ModuleType | None, str]:
+    """tools/pure_pursuit.py compiled by mypyc under another module name, or (None, why)."""
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        return None, "no C compiler"
+    try:
+        import mypyc  # noqa: F401
+    except ImportError:
+        return None, "mypyc (mypy) not installed"
+    src = Path(__file__).with_name("pure_pursuit.py")
+    shutil.copy(src, workdir / "pure_pursuit_mypyc.py")
+    root = str(Path(__file__).resolve().parents[1])  # so mypy finds vfo_rt
+    env = dict(os.environ, MYPYPATH=root)
+    r = subprocess.run([sys.executable, "-m", "mypyc", "pure_pursuit_mypyc.py"], cwd=workdir,
+                       env=env, capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        return None, f"mypyc failed: {(r.stdout + r.stderr).strip().splitlines()[-1:]}"
+    sys.path.insert(0, str(workdir))
+    try:
+        return importlib.import_module("pure_pursuit_mypyc"), "mypyc"
+    finally:
+        sys.path.remove(str(workdir))
 
 
 def sima_poses(rate_hz: float = 100.0) -> list[Pose]:
@@ -178,20 +99,44 @@ def bench_controller(cfg: BenchConfig) -> Result:
     wps = [(w.x_m, w.y_m) for w in p.waypoints]
     eps = p.waypoints[0].eps_m
 
+    py = load_python_controller()
+    py_cfg = py.ControllerConfig(limits=py.Limits(omega_max_radps=2.0))
+
     def vfo() -> float:
         return _time_steps(lambda: VfoController(p, ccfg), poses)
+
+    def vfo_python() -> float:
+        return _time_steps(lambda: py.VfoController(p, py_cfg), poses)
 
     def pursuit() -> float:
         return _time_steps(lambda: PurePursuit(start, wps, 0.3, 0.4, eps, limits), poses)
 
+    jobs = {"vfo": vfo, "py": vfo_python, "pp": pursuit}
+    tmp = tempfile.TemporaryDirectory(prefix="vfo-bench-pp-")
+    pp_c, pp_c_why = (None, "skipped (tiny)") if cfg.tiny else compiled_pursuit(Path(tmp.name))
+    if pp_c is not None:
+        jobs["ppc"] = lambda: _time_steps(
+            lambda: pp_c.PurePursuit(start, wps, 0.3, 0.4, eps, limits), poses)
     repeats = 3 if cfg.tiny else (9 if cfg.quick else 31)
-    got = repeat_interleaved({"vfo": vfo, "pp": pursuit}, repeats)
+    got = repeat_interleaved(jobs, repeats)
+    tmp.cleanup()
     target = Target("<= 3000 ns and <= baseline", lambda v, b: v <= 3000.0 and b is not None
                     and v <= b)
-    res = Result([Row("controller.step (SimA poses, w_max 2, status)", got["vfo"], "ns",
-                      got["pp"], "pure pursuit", target)])
+    res = Result([
+        Row(f"controller.step (SimA poses, w_max 2, status), {IMPLEMENTATION}", got["vfo"],
+            "ns", got["pp"], "pure pursuit", target),
+        Row("what-if: controller.step, the same source run as Python", got["py"], "ns",
+            got["pp"], "pure pursuit"),
+    ])
+    if "ppc" in got:
+        res.rows.append(Row(f"what-if: controller.step {IMPLEMENTATION} vs pure pursuit mypyc",
+                            got["vfo"], "ns", got["ppc"], "pure pursuit, mypyc"))
+    else:
+        res.notes.append(f"pure pursuit compiled with mypyc: not measured ({pp_c_why})")
     res.notes.append(f"controller.step: {len(poses)} SimA poses (100 Hz), CPU time per step, "
-                     f"median of {repeats} interleaved runs")
+                     f"median of {repeats} interleaved runs; the service's controller is "
+                     f"{IMPLEMENTATION} ({IMPLEMENTATION_NOTE}); the pure-pursuit baseline "
+                     "runs as Python")
     return res
 
 

@@ -18,10 +18,18 @@ _COMMANDS = (
 )
 
 
+def _version() -> str:
+    from vfo_rt import __version__
+    from vfo_rt.controller import IMPLEMENTATION, IMPLEMENTATION_NOTE
+
+    return f"vfo-rt {__version__} (controller: {IMPLEMENTATION}; {IMPLEMENTATION_NOTE})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vfo-rt", description="VFO way-point following controller for rovers, over MAVLink."
     )
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMANDS:
         try:

@@ -110,11 +110,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"vfo-rt run: {exc}", file=sys.stderr)
         return 2
+    from vfo_rt.controller import IMPLEMENTATION
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     print(f"vfo-rt run: vehicle {args.vehicle}, gcs {', '.join(args.gcs or ['udpout:127.0.0.1:14550'])}, "
-          f"{svc.rate_hz:g} Hz, clock {args.clock}", flush=True)
+          f"{svc.rate_hz:g} Hz, clock {args.clock}, controller {IMPLEMENTATION}", flush=True)
     if args.realtime is not None:
         _go_realtime(args.realtime)  # after the service's helper threads have started
     try:

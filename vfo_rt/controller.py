@@ -380,3 +380,13 @@ def scale_to_limits(u1: float, u2: float, wmax: float, vmax: float, half_track: 
     if which:
         return u1 / scale, u2 / scale, which
     return u1, u2, which
+
+
+# The same source compiled with mypyc (see vfo_rt/native.py) replaces the classes above when it
+# is built and current; the compiled copy itself is a different module and skips this.
+IMPLEMENTATION, IMPLEMENTATION_NOTE = "python", "compiled copy"
+if __name__ == "vfo_rt.controller":
+    from vfo_rt.native import adopt
+
+    IMPLEMENTATION, IMPLEMENTATION_NOTE = adopt(
+        globals(), ("Limits", "ControllerConfig", "Status", "VfoController", "scale_to_limits"))

@@ -145,11 +145,12 @@ def plan(
     ys = [w.y_m for w in wps]
     theta = plan_orientations(xs, ys, [w.sgn for w in wps], theta_final_rad, kp, eta)
     t_hat: list[float | None] = []
-    px, py = start_xy if start_xy is not None else (None, None)
+    prev = start_xy
     for w in wps:
-        if px is None:
+        if prev is None:
             t_hat.append(None)
         else:
-            t_hat.append(segment_bound_s(math.hypot(w.x_m - px, w.y_m - py), w.u2_mps, kp, eta))
-        px, py = w.x_m, w.y_m
+            d = math.hypot(w.x_m - prev[0], w.y_m - prev[1])
+            t_hat.append(segment_bound_s(d, w.u2_mps, kp, eta))
+        prev = (w.x_m, w.y_m)
     return Plan(wps, tuple(theta), kp, eta, tuple(t_hat), start_xy)
