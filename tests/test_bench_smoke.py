@@ -54,3 +54,14 @@ def test_unknown_benchmark_is_refused(capsys) -> None:
     except SystemExit as e:
         assert e.code == 2
     assert "unknown benchmark" in capsys.readouterr().err
+
+
+def test_overruns_are_matched_with_stalls_by_time_overlap():
+    from tools.bench_loop import coinciding
+
+    T = 0.01
+    overruns = [(10.0, 0.005), (20.0, 0.001)]  # covering [9.985, 10.0] and [19.989, 20.0]
+    assert coinciding(overruns, [(9.99, 0.002)], T) == 1  # stall [9.988, 9.99] overlaps
+    assert coinciding(overruns, [(9.98, 0.002)], T) == 0  # ended before the first began
+    assert coinciding(overruns, [(10.01, 0.02), (20.0, 0.003)], T) == 2
+    assert coinciding([], [(1.0, 1.0)], T) == 0

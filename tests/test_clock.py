@@ -3,12 +3,14 @@ which only assert "not early" (never an upper bound that a busy CI machine could
 
 from __future__ import annotations
 
+import ctypes
 import random
 import socket
+import sys
 
 import pytest
 
-from vfo_rt.clock import Deadlines, LoopStats, SimClock, WallClock
+from vfo_rt.clock import Deadlines, LoopStats, SimClock, WallClock, set_timer_slack
 
 
 def test_sim_clock_moves_only_when_told() -> None:
@@ -142,3 +144,27 @@ def test_wall_clock_wait_readable() -> None:
     finally:
         a.close()
         b.close()
+
+
+def test_overruns_are_logged_with_when_and_how_late() -> None:
+    dl = Deadlines(0.01, 0.0)
+    dl.after_tick(0.005)  # on time
+    dl.after_tick(0.0431)  # should have ended by 0.02
+    assert dl.overruns == 1
+    (when, late), = dl.recent_overruns
+    assert when == 0.0431 and late == pytest.approx(0.0231)
+    for _ in range(100):  # bounded: only the newest are kept
+        dl.after_tick(dl.next() + 0.015)
+    assert len(dl.recent_overruns) == 64 and dl.overruns == 101
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
+def test_timer_slack_is_set_for_the_calling_thread() -> None:
+    libc = ctypes.CDLL(None)
+    pr_get_timerslack = 30
+    before = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
+    try:
+        assert set_timer_slack(2e-6)
+        assert libc.prctl(pr_get_timerslack, 0, 0, 0, 0) == 2000
+    finally:
+        libc.prctl(29, before, 0, 0, 0)

@@ -26,7 +26,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ from tools.bench_common import (
     processes,
     start_sim,
 )
-from vfo_rt.clock import WallClock
+from vfo_rt.clock import WallClock, set_timer_slack
 
 RATES = (50.0, 100.0, 200.0, 500.0)
 MODE_AUTO = 10
@@ -63,6 +63,35 @@ class LoopRun:
     driving: bool = False
     interval_p99_s: float = math.nan  # |interval - T|, naive loop only
     floor: LoopRun | None = None  # a bare clock loop run concurrently in another process
+    # (monotonic time, seconds late): the service's overruns; the bare loop's stalls
+    late: list[tuple[float, float]] = field(default_factory=list)
+    steal_s: float = math.nan  # CPU time the hypervisor took from this VM meanwhile, all CPUs
+
+
+STALL_S = 0.002  # the bare loop woke this late or more: a stall of the machine, not of ours
+
+
+def host_steal_s() -> float:
+    """Machine-wide steal time so far (/proc/stat, 'steal' column of the cpu line): time the
+    hypervisor ran something else while this VM's CPUs wanted to run. nan where unknown."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def coinciding(overruns: list[tuple[float, float]], stalls: list[tuple[float, float]],
+               period_s: float) -> int:
+    """How many overruns overlap a stall of the bare loop in time. An overrun (end, late)
+    covers [end - late - period, end]; a stall (start, late) covers [start - late, start]."""
+    n = 0
+    for end, late in overruns:
+        a0, a1 = end - late - period_s, end
+        if any(b - lb <= a1 and a0 <= b for b, lb in stalls):
+            n += 1
+    return n
 
 
 def _rig(procs: Procs, rate_hz: float, state_dir: Path, wall: Any = None,
@@ -155,13 +184,16 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
                                 f"{seconds:g}"]) if floor else None
             with realtime(fifo):
+                st0 = host_steal_s()
                 w0, c0 = time.monotonic(), time.process_time()
                 svc.run(None, max_ticks=svc.counters.ticks + n)
                 w1, c1 = time.monotonic(), time.process_time()
+                st1 = host_steal_s()
             s = svc.stats.summary()
             run = LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
                           s["err_max_s"], s["tick_p50_s"], s["tick_p99_s"], int(s["overruns"]),
-                          (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)))
+                          (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)),
+                          late=list(svc.deadlines.recent_overruns), steal_s=st1 - st0)
             if bare is not None:
                 out, _ = bare.communicate(timeout=seconds + 30)
                 run.floor = LoopRun(**json.loads(out))
@@ -205,11 +237,14 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
 def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
     """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O."""
     from vfo_rt.clock import Deadlines, LoopStats
+    from vfo_rt.loop import TIMER_SLACK_S
 
     wall = WallClock()
+    set_timer_slack(TIMER_SLACK_S)  # as the service's loop does
     T = 1.0 / rate_hz
     n = round(seconds * rate_hz)
     stats = LoopStats(T, capacity=n)
+    stalls: list[tuple[float, float]] = []
     w0, c0 = time.monotonic(), time.process_time()
     dl = stats.deadlines = Deadlines(T, wall.now())
     for _ in range(n):
@@ -217,11 +252,14 @@ def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
         wall.sleep_until(target)
         start = wall.now()
         stats.record(start - target, 0.0)
+        if start - target >= STALL_S:
+            stalls.append((start, start - target))
         dl.after_tick(wall.now())
     w1, c1 = time.monotonic(), time.process_time()
     s = stats.summary()
     return LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
-                   s["err_max_s"], 0.0, 0.0, int(s["overruns"]), (c1 - c0) / (w1 - w0))
+                   s["err_max_s"], 0.0, 0.0, int(s["overruns"]), (c1 - c0) / (w1 - w0),
+                   late=stalls)
 
 
 def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
@@ -427,7 +465,16 @@ def bench_loop(cfg: BenchConfig) -> Result:
                 svc100.err_p99_s, "service", scale=1e3),
             Row("floor: bare clock loop 100 Hz period error p99.9", floor.err_p999_s, "ms",
                 svc100.err_p999_s, "service", scale=1e3),
+            Row("floor: loop 100 Hz overruns during a stall the bare loop saw too",
+                coinciding(svc100.late, floor.late, 0.01), "", svc100.overruns,
+                "all overruns"),
         ]
+        res.notes.append(
+            f"loop 100 Hz: overruns (monotonic s, ms late): "
+            f"{', '.join(f'{t:.2f} {x * 1e3:.1f}' for t, x in svc100.late) or 'none'}; bare "
+            f"loop stalls >= {STALL_S * 1e3:g} ms: "
+            f"{', '.join(f'{t:.2f} {x * 1e3:.1f}' for t, x in floor.late) or 'none'}; "
+            f"hypervisor steal during the run {svc100.steal_s * 1e3:.0f} ms (all CPUs)")
         res.notes.append(
             f"floor (tools.bench_loop.bare_clock_run: WallClock.sleep_until alone, no work, in "
             f"another process during the 100 Hz service run) at 100 Hz: err p99 "

@@ -8,10 +8,13 @@ percentiles of the timing error over a fixed-size ring buffer.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import select
+import sys
 import time
 from array import array
+from collections import deque
 from collections.abc import Sequence
 from typing import Protocol
 
@@ -65,6 +68,22 @@ class WallClock:
         return ready
 
 
+PR_SET_TIMERSLACK = 29  # linux/prctl.h
+
+
+def set_timer_slack(slack_s: float) -> bool:
+    """The calling thread's timer slack (Linux): how late the kernel may wake a sleep or a
+    select() to batch wake-ups; 50 us by default, which lands in the deadline error. Returns
+    False where it is not available (other systems, no libc); nothing else changes then."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(PR_SET_TIMERSLACK, max(1, round(slack_s * 1e9)), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 class SimClock:
     """Manual clock: sleep_until() jumps, so time only moves when the caller says so."""
 
@@ -107,6 +126,9 @@ class Deadlines:
         self.k = 0
         self.overruns = 0
         self.skipped = 0
+        # (when the late tick ended, how far past its following deadline) for the newest ones:
+        # lets an overrun be matched with what else happened on the machine at that moment
+        self.recent_overruns: deque[tuple[float, float]] = deque(maxlen=64)
 
     def next(self) -> float:
         return self.t0_s + self.k * self.period_s
@@ -119,6 +141,7 @@ class Deadlines:
             self.k = k
             return 0
         self.overruns += 1
+        self.recent_overruns.append((now_s, now_s - (t0 + k * T)))
         k_new = max(k + 1, math.floor((now_s - t0) / T) + 1)
         while t0 + k_new * T <= now_s:  # guard the float division at exact grid points
             k_new += 1
