@@ -65,3 +65,16 @@ def test_overruns_are_matched_with_stalls_by_time_overlap():
     assert coinciding(overruns, [(9.98, 0.002)], T) == 0  # ended before the first began
     assert coinciding(overruns, [(10.01, 0.02), (20.0, 0.003)], T) == 2
     assert coinciding([], [(1.0, 1.0)], T) == 0
+
+
+def test_repeated_loop_runs_take_medians_and_sum_overruns():
+    from tools.bench_loop import LoopRun, median_run
+
+    def run(p99, ovr, late):
+        return LoopRun(100.0, 30.0, 3000, 0.0, p99, 10 * p99, 20 * p99, 0.1, 0.2, ovr, 0.04,
+                       True, late=late, steal_s=0.01)
+
+    m = median_run([run(0.3, 0, []), run(0.1, 2, [(1.0, 0.01), (2.0, 0.02)]), run(0.2, 1,
+                                                                               [(3.0, 0.01)])])
+    assert m.err_p99_s == 0.2 and m.err_p999_s == 2.0 and m.overruns == 3
+    assert len(m.late) == 3 and abs(m.steal_s - 0.03) < 1e-12

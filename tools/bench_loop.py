@@ -428,7 +428,10 @@ def bench_loop(cfg: BenchConfig) -> Result:
     rates = (100.0,) if cfg.tiny else RATES
     svc100: LoopRun | None = None
     for rate in rates:
-        svc = _service_run(rate, secs, floor=rate == 100.0 and not cfg.tiny)
+        # The targeted rate: the median of 3 runs (as the targets are stated); others: one run
+        n_runs = 3 if rate == 100.0 and not (cfg.tiny or cfg.quick) else 1
+        runs = [_service_run(rate, secs) for _ in range(n_runs)]
+        svc = median_run(runs)
         nai = _naive_run(rate, secs)
         if rate == 100.0:
             svc100 = svc
@@ -452,29 +455,43 @@ def bench_loop(cfg: BenchConfig) -> Result:
             Row(f"{hz} CPU share of one core", svc.cpu_share, "%", nai.cpu_share, "naive",
                 at_most(0.05, "<= 5 %") if tgt else None, scale=100.0),
         ]
+        if n_runs > 1:
+            res.notes.append(
+                f"{hz}: median of {n_runs} runs of {secs:g} s, overruns summed over them; per run "
+                "p99 / p99.9 / max ms, overruns: " + "; ".join(
+                    f"{r.err_p99_s * 1e3:.3f} / {r.err_p999_s * 1e3:.3f} / "
+                    f"{r.err_max_s * 1e3:.2f}, {r.overruns}" for r in runs))
         res.notes.append(
             f"{hz}: {svc.ticks} ticks in {svc.seconds:.1f} s, tick p50 {svc.tick_p50_s * 1e3:.3f}"
             f" ms p99 {svc.tick_p99_s * 1e3:.3f} ms, driving={svc.driving}; naive: achieved "
             f"{nai.ticks / nai.seconds:.1f} Hz, interval |dt-T| p99 {nai.interval_p99_s * 1e3:.3f}"
             f" ms, tick p50 {nai.tick_p50_s * 1e3:.3f} ms")
+    if svc100 is not None:
+        res.notes.append(
+            f"loop 100 Hz: overruns (monotonic s, ms late): {_late(svc100.late)}; hypervisor "
+            f"steal during the run {svc100.steal_s * 1e3:.0f} ms (all CPUs)")
     if not cfg.tiny:
-        assert svc100 is not None and svc100.floor is not None
-        floor = svc100.floor
+        assert svc100 is not None
+        # A second 100 Hz run with the bare clock loop beside it in another process: the
+        # platform's floor, and whether an overrun was the machine's (both stalled at once).
+        # Not the run above: a third process waking at the same rate competes for the two
+        # CPUs at the same instants and adds its own tail.
+        beside = _service_run(100.0, secs, floor=True)
+        assert beside.floor is not None
+        floor = beside.floor
         res.rows += [
             Row("floor: bare clock loop 100 Hz period error p99", floor.err_p99_s, "ms",
-                svc100.err_p99_s, "service", scale=1e3),
+                beside.err_p99_s, "service beside it", scale=1e3),
             Row("floor: bare clock loop 100 Hz period error p99.9", floor.err_p999_s, "ms",
-                svc100.err_p999_s, "service", scale=1e3),
-            Row("floor: loop 100 Hz overruns during a stall the bare loop saw too",
-                coinciding(svc100.late, floor.late, 0.01), "", svc100.overruns,
-                "all overruns"),
+                beside.err_p999_s, "service beside it", scale=1e3),
+            Row("floor: service overruns during a stall the bare loop saw too",
+                coinciding(beside.late, floor.late, 0.01), "", beside.overruns,
+                "all its overruns"),
         ]
         res.notes.append(
-            f"loop 100 Hz: overruns (monotonic s, ms late): "
-            f"{', '.join(f'{t:.2f} {x * 1e3:.1f}' for t, x in svc100.late) or 'none'}; bare "
-            f"loop stalls >= {STALL_S * 1e3:g} ms: "
-            f"{', '.join(f'{t:.2f} {x * 1e3:.1f}' for t, x in floor.late) or 'none'}; "
-            f"hypervisor steal during the run {svc100.steal_s * 1e3:.0f} ms (all CPUs)")
+            f"service beside the bare loop at 100 Hz: overruns {_late(beside.late)}; bare loop "
+            f"stalls >= {STALL_S * 1e3:g} ms: {_late(floor.late)}; steal "
+            f"{beside.steal_s * 1e3:.0f} ms")
         res.notes.append(
             f"floor (tools.bench_loop.bare_clock_run: WallClock.sleep_until alone, no work, in "
             f"another process during the 100 Hz service run) at 100 Hz: err p99 "
@@ -501,6 +518,27 @@ def bench_loop(cfg: BenchConfig) -> Result:
         res.notes.append(f"loop 100 Hz CPU per tick, us (thread_time around each part): {parts}")
         res.notes.append(f"loop 100 Hz per tick, CPU (cProfile, inflated ~3x): {prof}")
     return res
+
+
+def median_run(runs: list[LoopRun]) -> LoopRun:
+    """Per-figure medians of repeated runs; overruns, overrun times and steal are summed."""
+    if len(runs) == 1:
+        return runs[0]
+
+    def med(name: str) -> float:
+        v = sorted(getattr(r, name) for r in runs)
+        return v[len(v) // 2]
+
+    r0 = runs[0]
+    return LoopRun(r0.rate_hz, med("seconds"), int(med("ticks")), med("err_p50_s"),
+                   med("err_p99_s"), med("err_p999_s"), med("err_max_s"), med("tick_p50_s"),
+                   med("tick_p99_s"), sum(r.overruns for r in runs), med("cpu_share"),
+                   all(r.driving for r in runs), late=[e for r in runs for e in r.late],
+                   steal_s=sum(r.steal_s for r in runs))
+
+
+def _late(events: list[tuple[float, float]]) -> str:
+    return ", ".join(f"{t:.2f} s {x * 1e3:.1f} ms late" for t, x in events) or "none"
 
 
 def _pct(values: list[float], p: float) -> float:
