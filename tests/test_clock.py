@@ -3,14 +3,12 @@ which only assert "not early" (never an upper bound that a busy CI machine could
 
 from __future__ import annotations
 
-import ctypes
 import random
 import socket
-import sys
 
 import pytest
 
-from vfo_rt.clock import Deadlines, LoopStats, SimClock, WallClock, set_timer_slack
+from vfo_rt.clock import Deadlines, LoopStats, SimClock, WallClock
 
 
 def test_sim_clock_moves_only_when_told() -> None:
@@ -156,15 +154,3 @@ def test_overruns_are_logged_with_when_and_how_late() -> None:
     for _ in range(100):  # bounded: only the newest are kept
         dl.after_tick(dl.next() + 0.015)
     assert len(dl.recent_overruns) == 64 and dl.overruns == 101
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
-def test_timer_slack_is_set_for_the_calling_thread() -> None:
-    libc = ctypes.CDLL(None)
-    pr_get_timerslack = 30
-    before = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
-    try:
-        assert set_timer_slack(2e-6)
-        assert libc.prctl(pr_get_timerslack, 0, 0, 0, 0) == 2000
-    finally:
-        libc.prctl(29, before, 0, 0, 0)

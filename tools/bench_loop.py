@@ -10,8 +10,10 @@ simulator, `tick(); time.sleep(T)`, the same Service doing the same work per tic
 
 Period error = tick start - k-th deadline t0 + k T (for the naive loop this includes its drift:
 it never looks at the clock). Overruns: the Service's Deadlines count; for the naive loop the
-periods it lost against the nominal rate. Rows named "what-if" or "floor" are not the product:
-they measure a proposed change (or the bare platform) to show what it would give.
+periods it lost against the nominal rate. At 100 Hz, the rate with targets, the figures are
+the median of three runs. Rows named "what-if" or "floor" are not the product: they measure a
+proposed change (or the bare platform, in a separate run beside the service, with each
+service overrun matched against the bare loop's stalls) to show what it would give.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from tools.bench_common import (
     processes,
     start_sim,
 )
-from vfo_rt.clock import WallClock, set_timer_slack
+from vfo_rt.clock import WallClock
 
 RATES = (50.0, 100.0, 200.0, 500.0)
 MODE_AUTO = 10
@@ -237,10 +239,7 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
 def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
     """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O."""
     from vfo_rt.clock import Deadlines, LoopStats
-    from vfo_rt.loop import TIMER_SLACK_S
-
     wall = WallClock()
-    set_timer_slack(TIMER_SLACK_S)  # as the service's loop does
     T = 1.0 / rate_hz
     n = round(seconds * rate_hz)
     stats = LoopStats(T, capacity=n)

@@ -8,10 +8,8 @@ percentiles of the timing error over a fixed-size ring buffer.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import select
-import sys
 import time
 from array import array
 from collections import deque
@@ -66,22 +64,6 @@ class WallClock:
             return []
         ready, _, _ = select.select(fds, (), (), timeout)
         return ready
-
-
-PR_SET_TIMERSLACK = 29  # linux/prctl.h
-
-
-def set_timer_slack(slack_s: float) -> bool:
-    """The calling thread's timer slack (Linux): how late the kernel may wake a sleep or a
-    select() to batch wake-ups; 50 us by default, which lands in the deadline error. Returns
-    False where it is not available (other systems, no libc); nothing else changes then."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return int(libc.prctl(PR_SET_TIMERSLACK, max(1, round(slack_s * 1e9)), 0, 0, 0)) == 0
-    except (OSError, AttributeError):
-        return False
 
 
 class SimClock:

@@ -18,7 +18,7 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
-from vfo_rt.clock import Deadlines, set_timer_slack
+from vfo_rt.clock import Deadlines
 
 if TYPE_CHECKING:
     from vfo_rt.service import Service
@@ -26,7 +26,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("vfo_rt.loop")
 
 SPIN_MARGIN_S = 0.00015  # the last stretch before a deadline is spun, not slept (precision)
-TIMER_SLACK_S = 1e-6  # the wall loop's timer slack (the kernel default, 50 us, adds to the error)
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
 WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
 
@@ -85,8 +84,6 @@ def run_wall(svc: Service, stop: Any = None, max_ticks: int | None = None) -> No
     lock = PhaseLock(T) if svc.cfg.phase_lock else None
     svc.phase_lock = lock
     waitable = hasattr(wall, "wait_readable")
-    if not set_timer_slack(TIMER_SLACK_S):
-        log.debug("timer slack not settable here; wake-ups may be up to 50 us later")
     while not _stopped(svc, stop, max_ticks):
         target = dl.next()
         while True:  # wait for the deadline, reading what arrives meanwhile
