@@ -63,7 +63,7 @@ def adopt(namespace: dict[str, Any], names: tuple[str, ...]) -> tuple[str, str]:
         return IMPL_PYTHON, why
     for name in names:
         namespace[name] = getattr(mod, name)
-    return IMPL_NATIVE, mod_file
+    return IMPL_NATIVE, "built from the current controller.py"
 
 
 def load_python_controller() -> ModuleType:
