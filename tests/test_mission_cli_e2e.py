@@ -74,3 +74,24 @@ def test_upload_download_on_the_simulator(tmp_path):
         assert same_rows(read_mission_file_text(r.stdout), read_mission_file(builtin_mission("simA")))
     finally:
         procs.close()
+
+
+def test_cli_reports_what_the_service_says(service_port, tmp_path):
+    """Accepted: the service's plan summary is shown. Refused: its reason (which item, which
+    rule) reaches the user, not just the MISSION_ACK code; the old mission stays."""
+    url = f"udpin:127.0.0.1:{service_port}"
+    r = mission_cli("upload", "simA", "--connect", url)
+    assert r.returncode == 0, r.stderr
+    assert "vehicle: Mission: 5 WP, predicted" in r.stderr
+    bad = tmp_path / "dup.waypoints"
+    rows = ["QGC WPL 110", "0\t1\t0\t16\t0\t0\t0\t0\t0\t0\t0\t1"]
+    for seq in (1, 2):  # the same way-point twice
+        rows.append(f"{seq}\t0\t1\t16\t0\t0.05\t0\t0\t1.5\t1.5\t0\t1")
+    bad.write_text("\n".join(rows) + "\n")
+    r = mission_cli("upload", str(bad), "--connect", url)
+    assert r.returncode == 1
+    assert "refused" in r.stderr and 'the vehicle says: "Mission rejected' in r.stderr, r.stderr
+    assert "coincides with the previous" in r.stderr  # a long text, reassembled from chunks
+    r = mission_cli("download", "--connect", url)
+    assert r.returncode == 0
+    assert same_rows(read_mission_file_text(r.stdout), read_mission_file(builtin_mission("simA")))

@@ -49,10 +49,13 @@ class FakeVehicle(threading.Thread):
         legacy: bool = False,
         ignore_counts: int = 0,
         mute: bool = False,
+        text: str | None = None,
     ) -> None:
         super().__init__(daemon=True)
         self.conn = connect(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
         self.nack, self.legacy, self.ignore_counts, self.mute = nack, legacy, ignore_counts, mute
+        self.text = text  # a STATUSTEXT sent right after each final MISSION_ACK, as vfo-rt does
+        self.chunks: list[Any] = []  # ... or these (a chunked long STATUSTEXT)
         self.mission: list[MissionItem] = []
         self.received: list[str] = []
         self._incoming: list[MissionItem] = []
@@ -84,6 +87,10 @@ class FakeVehicle(threading.Thread):
 
     def _ack(self, result: int) -> None:
         self._send(mav.MAVLink_mission_ack_message(*GCS, result, 0))
+        if self.text is not None:
+            self._send(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_INFO, self.text.encode()))
+        for chunk in self.chunks:
+            self._send(chunk)
 
     def _request(self, seq: int) -> None:
         cls = (
@@ -334,6 +341,42 @@ def test_cli_no_heartbeat_exits_1(port: int, capsys: pytest.CaptureFixture[str])
     url = f"udpin:127.0.0.1:{port}"
     assert cli.main(["mission", "clear", "--connect", url, "--timeout", "0.2"]) == 1
     assert f"no heartbeat from system 1 on {url} within 0.2 s" in capsys.readouterr().err
+
+
+def test_refusal_carries_the_vehicles_reason(
+    gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
+) -> None:
+    vehicle_factory(nack=mav.MAV_MISSION_INVALID, text="Mission rejected: item 2: duplicate")
+    assert wait_heartbeat(gcs, 1, 3.0) is not None
+    with pytest.raises(MissionTransferError) as info:
+        upload(gcs, _mission(3))
+    assert info.value.result_code == mav.MAV_MISSION_INVALID
+    assert 'the vehicle says: "Mission rejected: item 2: duplicate"' in str(info.value)
+
+
+def test_long_reasons_are_reassembled_from_chunks(
+    gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
+) -> None:
+    from vfo_rt.protocol_types import statustext
+
+    reason = "Mission rejected: item 7: coincides with the previous way-point (0.000 m apart)"
+    vehicle = vehicle_factory(nack=mav.MAV_MISSION_INVALID)
+    vehicle.chunks = [o.msg for o in statustext(mav.MAV_SEVERITY_WARNING, reason)]
+    assert len(vehicle.chunks) == 2
+    assert wait_heartbeat(gcs, 1, 3.0) is not None
+    with pytest.raises(MissionTransferError) as info:
+        upload(gcs, _mission(3))
+    assert f'the vehicle says: "{reason}"' in str(info.value)
+
+
+def test_accepted_upload_returns_what_the_vehicle_said(
+    gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
+) -> None:
+    vehicle = vehicle_factory(text="Mission: 2 WP, predicted 9.0 s")
+    assert wait_heartbeat(gcs, 1, 3.0) is not None
+    said = upload(gcs, _mission(3), said_wait_s=2.0)  # the text follows the ACK
+    assert said == ["Mission: 2 WP, predicted 9.0 s"]
+    assert len(vehicle.mission) == 3
 
 
 def test_cli_nack_exits_1(

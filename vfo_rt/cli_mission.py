@@ -70,10 +70,13 @@ def cmd_upload(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
-    if _transfer(conn, mission_client.upload, items, progress=_progress("uploading"),
-                 **_target(args)) is _FAILED:
+    said = _transfer(conn, mission_client.upload, items, progress=_progress("uploading"),
+                     said_wait_s=0.3, **_target(args))
+    if said is _FAILED:
         return 1
     print(f"uploaded {len(items)} items to system {args.target_system}", file=sys.stderr)
+    for text in said:
+        print(f"vehicle: {text}", file=sys.stderr)
     return 0
 
 

@@ -22,6 +22,8 @@ from vfo_rt.mission import MissionItem, from_mavlink, to_mission_item, to_missio
 
 ITEM_TIMEOUT_S = 1.5  # MAVLink mission protocol: default item/reply timeout
 ITEM_RETRIES = 5  # ... and number of re-sends before giving up
+REASON_WAIT_S = 0.5  # after a refusal, how long to wait for the STATUSTEXT that says why
+STATUSTEXT_LEN = 50  # chars in one STATUSTEXT
 _MISSION = mav.MAV_MISSION_TYPE_MISSION
 _ACCEPTED = mav.MAV_MISSION_ACCEPTED
 
@@ -47,11 +49,12 @@ def result_name(code: int) -> str:
     return entry.name if entry is not None else f"MAV_MISSION_RESULT({code})"
 
 
-def _refused(what: str, ack: Any) -> MissionTransferError:
+def _refused(what: str, ack: Any, reason: str = "") -> MissionTransferError:
     code = int(ack.type)
     entry = mav.enums["MAV_MISSION_RESULT"].get(code)
     why = f" ({entry.description.rstrip('.')})" if entry is not None and entry.description else ""
-    return MissionTransferError(code, f"{what} refused: {result_name(code)}{why}")
+    said = f'; the vehicle says: "{reason}"' if reason else ""
+    return MissionTransferError(code, f"{what} refused: {result_name(code)}{why}{said}")
 
 
 # --- connection helpers ----------------------------------------------------------------------
@@ -106,6 +109,8 @@ class _Link:
         self.tc = target_component
         self.timeout_s = timeout_s
         self.retries = retries
+        self.texts: list[str] = []  # the target's STATUSTEXTs during this transfer
+        self._chunks: dict[int, dict[int, str]] = {}  # long STATUSTEXTs being reassembled
         self.drain()
 
     def send(self, msg: Any) -> None:
@@ -130,16 +135,63 @@ class _Link:
                 return
 
     def recv(self, types: list[str], deadline: float | None = None) -> Any | None:
-        """Next relevant message of `types` before `deadline` (default: one item timeout)."""
+        """Next relevant message of `types` before `deadline` (default: one item timeout).
+        The target's STATUSTEXTs met on the way are kept in `texts` (a vehicle says there why
+        it refused a mission, right after the MISSION_ACK)."""
         if deadline is None:
             deadline = time.monotonic() + self.timeout_s
+        want = [*types, "STATUSTEXT"]
         while (left := deadline - time.monotonic()) > 0:
-            msg = self.conn.recv_match(type=types, blocking=True, timeout=left)
+            msg = self.conn.recv_match(type=want, blocking=True, timeout=left)
             if msg is None:
                 return None
-            if self._relevant(msg):
-                return msg
+            if not self._relevant(msg):
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                self._note(msg)
+                if "STATUSTEXT" not in types:
+                    continue
+            return msg
         return None
+
+    def _note(self, msg: Any) -> None:
+        """Keep a STATUSTEXT; MAVLink 2 long texts come in 50-char chunks sharing a nonzero
+        id, the last one shorter than 50 chars."""
+        text = str(msg.text).rstrip("\x00")
+        mid = int(getattr(msg, "id", 0) or 0)
+        if mid:
+            parts = self._chunks.setdefault(mid, {})
+            parts[int(getattr(msg, "chunk_seq", 0))] = text
+            if len(text) >= STATUSTEXT_LEN:
+                return  # more to come
+            text = "".join(parts[k] for k in sorted(parts))
+            del self._chunks[mid]
+        text = text.strip()
+        if text and len(self.texts) < 32:
+            self.texts.append(text)
+
+    def _await_text(self, wait_s: float) -> None:
+        deadline = time.monotonic() + wait_s
+        while not self.texts and self.recv(["STATUSTEXT"], deadline) is not None:
+            pass
+
+    def reason(self) -> str:
+        """The first STATUSTEXT that is complete within REASON_WAIT_S (or one already seen)."""
+        self._await_text(REASON_WAIT_S)
+        return self.texts[0] if self.texts else ""
+
+    def texts_so_far(self, wait_s: float = 0.0) -> list[str]:
+        """What the target has said: those seen, plus any already queued; with wait_s, wait
+        up to that long for a first one if none came yet."""
+        if wait_s > 0.0:
+            self._await_text(wait_s)
+        for _ in range(64):
+            msg = self.conn.recv_match(type="STATUSTEXT", blocking=False)
+            if msg is None:
+                break
+            if self._relevant(msg):
+                self._note(msg)
+        return list(self.texts)
 
     def exchange(
         self,
@@ -184,8 +236,12 @@ def upload(
     timeout_s: float = ITEM_TIMEOUT_S,
     retries: int = ITEM_RETRIES,
     progress: Progress | None = None,
-) -> None:
-    """Write `items` (row 0 = home, renumbered in the given order) to the vehicle's mission."""
+    said_wait_s: float = 0.0,
+) -> list[str]:
+    """Write `items` (row 0 = home, renumbered in the given order) to the vehicle's mission.
+    Returns what the vehicle said meanwhile (STATUSTEXT; vfo-rt says the planned mission's size
+    and predicted time right after its ACK: `said_wait_s` waits that long for it). A refusal
+    raises MissionTransferError with the vehicle's reason in it."""
     link = _Link(conn, target_system, target_component, timeout_s, retries)
     rows = [
         it
@@ -218,14 +274,14 @@ def upload(
             continue
         if msg.get_type() == "MISSION_ACK":
             if msg.type != _ACCEPTED:
-                raise _refused("upload", msg)
+                raise _refused("upload", msg, link.reason())
             if sent < total:
                 raise MissionTransferError(
                     None, f"upload: vehicle acknowledged after only {sent} of {total} items"
                 )
             if progress is not None:
                 progress(total, total)
-            return
+            return link.texts_so_far(said_wait_s)
         seq = int(msg.seq)
         if seq >= total:
             raise MissionTransferError(
@@ -264,7 +320,7 @@ def download(
         "download: MISSION_REQUEST_LIST",
     )
     if count.get_type() == "MISSION_ACK":
-        raise _refused("download", count)
+        raise _refused("download", count, link.reason())
     total = int(count.count)
     items: list[MissionItem] = []
     for seq in range(total):
@@ -275,7 +331,7 @@ def download(
             accept=lambda m, s=seq: m.get_type() == "MISSION_ACK" or int(m.seq) == s,
         )
         if msg.get_type() == "MISSION_ACK":
-            raise _refused("download", msg)
+            raise _refused("download", msg, link.reason())
         items.append(_tidy(from_mavlink(msg), msg.get_type() == "MISSION_ITEM"))
         if progress is not None:
             progress(seq + 1, total)
@@ -302,4 +358,4 @@ def clear(
         "clear: MISSION_CLEAR_ALL",
     )
     if ack.type != _ACCEPTED:
-        raise _refused("clear", ack)
+        raise _refused("clear", ack, link.reason())
