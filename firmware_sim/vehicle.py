@@ -47,7 +47,6 @@ _MASK_USED = (
     | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
     | mav.POSITION_TARGET_TYPEMASK_FORCE_SET
 )
-VELOCITY_YAW_RATE_MASK = 0x05E7  # the canonical mask; vy/vz bits may differ (both unused here)
 STATUSTEXT_EVERY_MS = 5000  # rate limit per kind of complaint
 _TELEMETRY_IDS = frozenset(
     {

@@ -9,6 +9,7 @@ back to Python there).
 
 from __future__ import annotations
 
+import hashlib
 import importlib.machinery
 import math
 import os
@@ -145,6 +146,11 @@ def test_same_commands_for_arbitrary_pose_sequences(poses, wmax):
         assert _status(a) == _status(b)
 
 
+def _digest(text: str) -> str:
+    """As setup.py stamps the compiled copy: SHA-256 of the source file's bytes."""
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 # -- choosing the implementation (runs with or without a compiled build) -------------------
 class _FakeCompiled:
     """Stands in for the compiled module so adopt() can be tested without a build."""
@@ -168,7 +174,7 @@ def _adopt_with(monkeypatch, tmp_path, module, source_text: str):
 def test_adopt_uses_a_current_build(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
     text = "x = 1\n"
-    digest = native.source_digest_text(text)
+    digest = _digest(text)
     (impl, _), ns = _adopt_with(monkeypatch, tmp_path, _FakeCompiled(digest), text)
     assert impl == native.IMPL_NATIVE
     assert all(ns[n] == f"compiled {n}" for n in NAMES)
@@ -176,7 +182,7 @@ def test_adopt_uses_a_current_build(monkeypatch, tmp_path):
 
 def test_adopt_refuses_a_stale_build_and_warns(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
-    stale = _FakeCompiled(native.source_digest_text("x = 1\n"))
+    stale = _FakeCompiled(_digest("x = 1\n"))
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         (impl, why), ns = _adopt_with(monkeypatch, tmp_path, stale, "x = 2\n")
@@ -188,7 +194,7 @@ def test_adopt_refuses_a_stale_build_and_warns(monkeypatch, tmp_path):
 def test_adopt_ignores_the_uncompiled_copy(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
     text = "x = 1\n"
-    copy = _FakeCompiled(native.source_digest_text(text))
+    copy = _FakeCompiled(_digest(text))
     copy.__file__ = "/x/_controller_native.py"
     (impl, _), ns = _adopt_with(monkeypatch, tmp_path, copy, text)
     assert impl == native.IMPL_PYTHON

@@ -11,7 +11,6 @@ import gc
 import math
 import os
 import re
-import socket
 import statistics
 import subprocess
 import sys
@@ -20,6 +19,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from tools.procs import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,10 +95,6 @@ def repeat_interleaved(fns: dict[str, Callable[[], float]], repeats: int) -> dic
 
 
 # --- processes -------------------------------------------------------------------------------
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Procs:
@@ -113,20 +110,11 @@ class Procs:
         self.procs.append(p)
         return p
 
-    def stop(self, p: subprocess.Popen, timeout: float = 5.0) -> None:
-        if p.poll() is None:
-            p.terminate()
-        try:
-            p.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=timeout)
-        if p.stdout:
-            p.stdout.close()
+    def stop(self, p: subprocess.Popen) -> None:
+        stop_processes([p])
 
     def close(self) -> None:
-        for p in self.procs:
-            self.stop(p)
+        stop_processes(self.procs)
         self.procs.clear()
 
 

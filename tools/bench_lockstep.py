@@ -26,13 +26,13 @@ from tools.bench_common import (
     Result,
     Row,
     at_least,
-    free_port,
     median,
     processes,
     sima_items,
     start_sim,
 )
 from tools.bench_profile import describe
+from tools.procs import free_port
 
 RATE_HZ = 50.0
 MODE_AUTO = 10

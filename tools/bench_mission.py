@@ -22,11 +22,11 @@ from tools.bench_common import (
     Result,
     Row,
     at_most,
-    free_port,
     median,
     processes,
     vm_rss_kib,
 )
+from tools.procs import free_port
 
 MAX_ITEMS = 10_000  # vfo_rt.mission_protocol.DEFAULT_MAX_ITEMS, home included
 

@@ -236,15 +236,6 @@ class UdpRelay(_Worker):
     def counters(self) -> dict[str, RelayCounters]:
         return {"to_target": self._c2t.counters, "to_client": self._t2c.counters}
 
-    def set_faults(
-        self, *, to_target: FaultSpec | None = None, to_client: FaultSpec | None = None
-    ) -> None:
-        """Change the faults while running (a reference swap, seen by the next datagram)."""
-        if to_target is not None:
-            self._c2t.spec = to_target
-        if to_client is not None:
-            self._t2c.spec = to_client
-
     # ---- thread ----------------------------------------------------------------------
     def _step(self, now: float, max_wait_s: float) -> None:
         wait = max_wait_s

@@ -40,6 +40,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tools.fault_relay import TcpRelay, UdpRelay
+from tools.procs import free_port, stop_processes
 from vfo_rt.mission import GLOBAL_FRAMES, MissionItem
 from vfo_rt.mission_client import (
     ITEM_TIMEOUT_S,
@@ -124,12 +125,6 @@ class ScenarioResult:
 
 
 # ---- processes ------------------------------------------------------------------------------
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((LO, 0))
-        return s.getsockname()[1]
-
-
 class Rig:
     """Processes (stdout/stderr to log files in a temp dir) and anything else to close."""
 
@@ -172,27 +167,13 @@ class Rig:
 
     @staticmethod
     def stop(p: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
-        if p.poll() is None:
-            p.send_signal(sig)
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=5)
+        stop_processes([p], sig)
 
     def close(self) -> None:
         try:
             self.stack.close()
         finally:
-            for p in self.procs:
-                if p.poll() is None:
-                    p.terminate()
-            for p in self.procs:
-                try:
-                    p.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(timeout=5)
+            stop_processes(self.procs)
             shutil.rmtree(self.dir, ignore_errors=True)
 
 

@@ -27,12 +27,6 @@ class Clock(Protocol):
     def sleep_until(self, t_s: float) -> None: ...
 
 
-class WaitableClock(Clock, Protocol):
-    """A clock the loop can also wait on for I/O (both clocks here are)."""
-
-    def wait_readable(self, fds: Sequence[int], t_s: float) -> list[int]: ...
-
-
 class WallClock:
     """time.monotonic(). Sleeping to a deadline: OS sleep until spin_s before it (the scheduler
     may wake us late by ~50-100 us), then busy-wait the rest, which costs a little CPU per tick

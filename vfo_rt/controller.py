@@ -131,7 +131,7 @@ class VfoController:
         self._decel = cfg.profile == PROFILE_DECEL
         self._a_dec = cfg.a_dec_mps2
         self._yaw_tol = cfg.yaw_tol_rad
-        lim = self._lim = cfg.limits
+        lim = cfg.limits
         # The limits as plain floats for the per-step check (0 = off).
         self._wmax = lim.omega_max_radps
         self._vmax = lim.v_max_mps
@@ -384,7 +384,7 @@ def scale_to_limits(u1: float, u2: float, wmax: float, vmax: float, half_track: 
 
 # The same source compiled with mypyc (see vfo_rt/native.py) replaces the classes above when it
 # is built and current; the compiled copy itself is a different module and skips this.
-IMPLEMENTATION, IMPLEMENTATION_NOTE = "python", "compiled copy"
+IMPLEMENTATION, IMPLEMENTATION_NOTE = "python", "loaded under another module name"
 if __name__ == "vfo_rt.controller":
     from vfo_rt.native import adopt
 

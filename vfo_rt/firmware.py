@@ -61,7 +61,6 @@ class FirmwareSide:
         self._att: Any = None
         self.fw_mode: int | None = None
         self.fw_armed = False
-        self.last_heartbeat_wall: float | None = None
         self.origin_latlon: tuple[float, float] | None = None
         self.global_pos: Any = None
         self.want_armed = False
@@ -69,7 +68,6 @@ class FirmwareSide:
         self.confirmed = True  # the firmware is in the wanted state (nothing to retry)
         self._tries = 0
         self._next_cmd_wall = 0.0
-        self.restarts = 0
         self.statustexts: list[str] = []  # firmware STATUSTEXTs to relay to ground stations
         self.events: list[str] = []  # EV_* for the service; it clears the list
 
@@ -98,7 +96,6 @@ class FirmwareSide:
             if msg.get_srcComponent() == self.fw_compid and msg.type != mav.MAV_TYPE_GCS:
                 self.fw_mode = int(msg.custom_mode)
                 self.fw_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-                self.last_heartbeat_wall = wall_s
                 self._check_drift()
         elif t == "COMMAND_ACK":
             self.handle_ack(msg)
@@ -134,7 +131,6 @@ class FirmwareSide:
                 return False  # the same instant again (e.g. LPN + ATTITUDE after ODOMETRY)
             # Time went backwards: the firmware rebooted. Take the new time base; the service
             # disarms, since a controller state from before means nothing now.
-            self.restarts += 1
             self.events.append(EV_RESTARTED)
         self.odom = Odometry(t_s, yaw, x, y, wall_s, int(t_ms))
         self.odom_seq += 1

@@ -46,7 +46,6 @@ class PhaseLock:
         self.min_shift_s = min_shift_s
         self._sin: deque[float] = deque(maxlen=window)
         self._cos: deque[float] = deque(maxlen=window)
-        self.shifts = 0
 
     def arrival(self, t_s: float, t0_s: float) -> None:
         a = 2.0 * math.pi * ((t_s - t0_s) % self.period_s) / self.period_s
@@ -67,7 +66,6 @@ class PhaseLock:
             return None
         self._sin.clear()  # samples were measured against the old grid
         self._cos.clear()
-        self.shifts += 1
         return delta
 
 

@@ -34,11 +34,6 @@ def source_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def source_digest_text(text: str) -> str:
-    """The digest of a source file holding `text` (UTF-8), as setup.py computes it."""
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
 def pure_requested() -> bool:
     return os.environ.get(PURE_ENV, "").strip() not in ("", "0")
 

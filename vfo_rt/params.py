@@ -152,9 +152,6 @@ class ParamStore:
         """callback(name, value) after each change (not for a set to the same value)."""
         self._listeners.append(callback)
 
-    def remove_listener(self, callback: Listener) -> None:
-        self._listeners.remove(callback)
-
     def check(self, name: str, value: object) -> tuple[bool, str]:
         """Would set(name, value) succeed? (ok, reason)."""
         d = self._defs.get(name)

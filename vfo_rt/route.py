@@ -22,7 +22,6 @@ from vfo_rt.planner import Plan, VfoInputError, Waypoint, plan
 CMD_WAYPOINT = mav.MAV_CMD_NAV_WAYPOINT
 CMD_REVERSE = mav.MAV_CMD_DO_SET_REVERSE
 CMD_SPEED = mav.MAV_CMD_DO_CHANGE_SPEED
-SUPPORTED_COMMANDS = (CMD_WAYPOINT, CMD_REVERSE, CMD_SPEED)
 
 
 class RouteError(ValueError):

@@ -80,10 +80,6 @@ class Scheduler:
             if us > t.budget_us:
                 e.overruns += 1
 
-    def reset_wall(self) -> None:
-        for e in self.entries:
-            e.next_s = 0.0
-
     def summary(self) -> list[dict]:
         return [
             {"job": e.task.name, "rate_hz": e.task.rate_hz, "budget_us": e.task.budget_us,

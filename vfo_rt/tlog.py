@@ -31,7 +31,6 @@ class TlogWriter:
         self.path = Path(path)
         self._f: Any = open(self.path, "ab" if append else "wb", buffering=BUFFER_BYTES)  # noqa: SIM115
         self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
-        self.frames = 0
 
     @property
     def closed(self) -> bool:
@@ -45,7 +44,6 @@ class TlogWriter:
         try:
             f.write(_STAMP.pack(max(0, int(round(t * 1e6)))))
             f.write(buf)
-            self.frames += 1
             now = time.monotonic()
             if now >= self._next_flush:
                 self._next_flush = now + FLUSH_INTERVAL_S
