@@ -177,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-trajectory", metavar="FILE", help="CSV t,theta,x,y,u1,u2 per physics step"
     )
     ck.add_argument("--quiet", action="store_true", help="no status line on stderr")
+    ck.add_argument(
+        "--cpus",
+        metavar="LIST",
+        help="run only on these CPUs (e.g. 1 or 0-1); in lockstep, the service's CPU",
+    )
     return ap
 
 
@@ -238,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     with ExitStack() as stack:
         try:
+            if a.cpus:
+                from vfo_rt.affinity import parse_cpu_list, pin_process
+
+                pin_process(parse_cpu_list(a.cpus))
             vehicle = _make_vehicle(a)
             links = _open_links(a, stack)
             log = open(a.log_trajectory, "w") if a.log_trajectory else None

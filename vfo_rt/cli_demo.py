@@ -27,7 +27,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         return 2
     cfg = DemoConfig(mission=args.mission, lockstep=args.lockstep, speedup=args.speedup,
                      gcs_urls=tuple(args.gcs or ()), rate_hz=args.rate_hz, out_dir=args.out,
-                     profile=args.profile, timeout_s=args.timeout, tlog=not args.no_tlog)
+                     profile=args.profile, timeout_s=args.timeout, tlog=not args.no_tlog,
+                     pin_lockstep=not args.no_pin)
     return run_demo(cfg, lambda s: print(s, flush=True))
 
 
@@ -56,4 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="give up after this much wall time driving (default: 120 s in "
                         "lockstep, else from the mission's time bound)")
     p.add_argument("--no-tlog", action="store_true", help="do not record OUT/run.tlog")
+    p.add_argument("--no-pin", action="store_true",
+                   help="lockstep: let the OS place the simulator and the service (by default "
+                        "both run on one CPU, which is faster: they take turns)")
     p.set_defaults(func=cmd_demo)

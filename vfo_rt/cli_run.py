@@ -49,6 +49,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", type=int, nargs="?", const=50, default=None, metavar="PRIO",
                    help="run the loop under SCHED_FIFO at PRIO (default 50; needs root or "
                         "CAP_SYS_NICE, else a warning and normal scheduling)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="run only on these CPUs (e.g. 3, 0,2 or 2-3): a CPU of its own on a "
+                        "robot; in lockstep the same CPU as the simulator (see docs/guide.md)")
     p.add_argument("--no-phase-lock", action="store_true",
                    help="wall clock: keep the tick grid where it started instead of placing "
                         "ticks just after odometry arrivals")
@@ -106,6 +109,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     try:
+        if getattr(args, "cpus", None):
+            from vfo_rt.affinity import parse_cpu_list, pin_process
+
+            pin_process(parse_cpu_list(args.cpus))  # before any thread starts: they inherit it
         svc = build_service(args)
     except (ValueError, OSError) as exc:
         print(f"vfo-rt run: {exc}", file=sys.stderr)
@@ -116,7 +123,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     print(f"vfo-rt run: vehicle {args.vehicle}, gcs {', '.join(args.gcs or ['udpout:127.0.0.1:14550'])}, "
-          f"{svc.rate_hz:g} Hz, clock {args.clock}, controller {IMPLEMENTATION}", flush=True)
+          f"{svc.rate_hz:g} Hz, clock {args.clock}, controller {IMPLEMENTATION}"
+          + (f", CPUs {args.cpus}" if getattr(args, "cpus", None) else ""), flush=True)
     if args.realtime is not None:
         _go_realtime(args.realtime)  # after the service's helper threads have started
     try:

@@ -25,6 +25,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt.affinity import lockstep_cpu
 from vfo_rt.mission import MissionItem
 from vfo_rt.mission_files import read_mission_file, resolve_mission
 from vfo_rt.params import ParamStore
@@ -61,6 +62,7 @@ class DemoConfig:
     timeout_s: float | None = None  # wall time for the driving phase; None: from the clock
     tlog: bool = True
     python: str = sys.executable
+    pin_lockstep: bool = True  # lockstep: the sim and the service on one CPU (vfo_rt.affinity)
 
     @property
     def vehicle_clock(self) -> bool:
@@ -207,7 +209,16 @@ def sim_argv(cfg: DemoConfig, m: Mission) -> list[str]:
         argv.append("--lockstep")
     elif cfg.speedup is not None:
         argv.append(f"--speedup={cfg.speedup:g}")
-    return argv
+    return argv + pin_argv(cfg)
+
+
+def pin_argv(cfg: DemoConfig) -> list[str]:
+    """--cpus for both children in lockstep: they take turns, so one CPU serves both and each
+    hand-over is a local switch rather than a cross-CPU wake-up (~1.3x faster here)."""
+    if not (cfg.lockstep and cfg.pin_lockstep):
+        return []
+    cpu = lockstep_cpu()
+    return [] if cpu is None else [f"--cpus={cpu}"]
 
 
 def service_argv(cfg: DemoConfig, sim_port: int, gcs_port: int) -> list[str]:
@@ -219,7 +230,7 @@ def service_argv(cfg: DemoConfig, sim_port: int, gcs_port: int) -> list[str]:
              "--no-state", "--control-log", str(cfg.out_dir / "control.jsonl")]
     if cfg.tlog:
         argv += ["--tlog", str(cfg.out_dir / "run.tlog")]
-    return argv
+    return argv + pin_argv(cfg)
 
 
 # --- the ground station ----------------------------------------------------------------------
@@ -510,6 +521,8 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
         (out / stale).unlink(missing_ok=True)
     clock = ("lockstep" if cfg.lockstep else f"{cfg.speedup:g}x" if cfg.speedup is not None
              else "real time")
+    if pin := pin_argv(cfg):
+        clock += f" (sim and service on CPU {pin[0].split('=')[1]})"
     say(f"demo: mission {cfg.mission} ({m.plan.n} way-points), start pose theta "
         f"{m.start[0]:g}, x {m.start[1]:g}, y {m.start[2]:g}; {cfg.rate_hz:g} Hz, {clock}; "
         f"output in {out}")

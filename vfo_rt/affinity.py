@@ -1,0 +1,85 @@
+"""CPU affinity for `vfo-rt run --cpus` and `vfo-sim --cpus` (Linux's sched_setaffinity).
+
+Two uses:
+- on a robot, keep the control loop on a CPU of its own, away from cameras and logging;
+- in lockstep, put the simulator and the service on the same CPU. They take turns strictly (one
+  waits in select() while the other works), so sharing a CPU costs nothing, and each hand-over
+  becomes a switch on that CPU instead of a wake-up sent to the other one, which on a virtual
+  machine is slow. BENCHMARKS.md has the figures.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def parse_cpu_list(text: str) -> frozenset[int]:
+    """'2', '0,2' or '0-3' (the kernel's cpulist form, as taskset -c takes) -> CPU numbers.
+    Raises ValueError with the reason."""
+    cpus: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError:
+            raise ValueError(f"--cpus {text!r}: expected CPU numbers like 1, 0,2 or 0-3") from None
+        if a < 0 or b < a:
+            raise ValueError(f"--cpus {text!r}: {part!r} is not a CPU range")
+        cpus.update(range(a, b + 1))
+    return frozenset(cpus)
+
+
+def allowed_cpus() -> frozenset[int] | None:
+    """The CPUs this process may run on, or None where the OS has no affinity call."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    return frozenset(os.sched_getaffinity(0))
+
+
+def pin_process(cpus: frozenset[int]) -> None:
+    """Run this process (all its threads, and those it starts later) on `cpus` only. Raises
+    ValueError naming the CPUs that exist when the set is not allowed here (cpuset, missing
+    CPU, no OS support)."""
+    allowed = allowed_cpus()
+    if allowed is None:
+        raise ValueError("--cpus: this operating system has no CPU affinity call")
+    if not cpus or not cpus <= allowed:
+        raise ValueError(f"--cpus {format_cpus(cpus)}: this process may use CPUs "
+                         f"{format_cpus(allowed)}")
+    os.sched_setaffinity(0, cpus)
+    # Threads started at import (numpy's BLAS pool) keep their own mask: set each one's too.
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError:  # ended meanwhile
+            pass
+
+
+def format_cpus(cpus: frozenset[int] | set[int]) -> str:
+    """The cpulist form back: {0, 1, 2, 5} -> '0-2,5'."""
+    out: list[str] = []
+    run: list[int] = []
+    for c in sorted(cpus):
+        if run and c != run[-1] + 1:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+            run = []
+        run.append(c)
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ",".join(out) or "none"
+
+
+def lockstep_cpu() -> int | None:
+    """The CPU a launcher puts a lockstep simulator and service on: the highest one it may use
+    (the launcher itself tends to run on the lowest), or None with one CPU or no affinity call,
+    where pinning would change nothing."""
+    allowed = allowed_cpus()
+    if not allowed or len(allowed) < 2:
+        return None
+    return max(allowed)
