@@ -38,9 +38,9 @@ def test_format_is_the_inverse():
 def test_a_cpu_outside_the_allowed_set_is_refused_with_the_ones_that_exist():
     allowed = affinity.allowed_cpus()
     assert allowed
-    missing = frozenset({max(allowed) + 64})
-    with pytest.raises(ValueError, match=f"may use CPUs {affinity.format_cpus(allowed)}"):
-        affinity.pin_process(missing)
+    n = os.cpu_count() or 1
+    with pytest.raises(ValueError, match=f"has CPUs {affinity.format_cpus(set(range(n)))}"):
+        affinity.pin_process(frozenset({n + 63}))
     assert affinity.allowed_cpus() == allowed  # unchanged
 
 

@@ -95,12 +95,13 @@ class Gcs:
             self.recv(["STATUSTEXT"], 0.05)
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process, s."""
+def _cpu_s(pid: int) -> tuple[float, float]:
+    """(utime, stime) of a process, s."""
     import os
 
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    tck = os.sysconf("SC_CLK_TCK")
+    return int(fields[11]) / tck, int(fields[12]) / tck
 
 
 def _ctx_switches(pid: int) -> int:
@@ -111,8 +112,10 @@ def _ctx_switches(pid: int) -> int:
     return n
 
 
-def fly_sima(procs: Procs, profile_dir: Path | None = None) -> dict[str, float]:
-    """One lockstep SimA flight; returns speed and per-process CPU."""
+def fly_sima(procs: Procs, profile_dir: Path | None = None, cpu: int | None = None
+             ) -> dict[str, float]:
+    """One lockstep SimA flight; returns speed and per-process CPU. cpu: run both processes
+    there (--cpus), as `vfo-rt demo --lockstep` does."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
     from vfo_rt import mission_client
@@ -120,11 +123,13 @@ def fly_sima(procs: Procs, profile_dir: Path | None = None) -> dict[str, float]:
     def prof(name: str) -> list[str]:
         return ["-m", "tools.bench_profile", str(profile_dir / name)] if profile_dir else []
 
-    sim, port = start_sim(procs, "--lockstep", f"--odom-rate={RATE_HZ:g}", prefix=prof("sim.prof"))
+    pin = [] if cpu is None else [f"--cpus={cpu}"]
+    sim, port = start_sim(procs, "--lockstep", f"--odom-rate={RATE_HZ:g}", *pin,
+                          prefix=prof("sim.prof"))
     gport = free_port()
     svc = procs.start([*prof("svc.prof"), "-m", "vfo_rt.cli", "run", "--vehicle",
                        f"tcp:127.0.0.1:{port}", "--gcs", f"udpin:127.0.0.1:{gport}",
-                       "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}", "--no-state"])
+                       "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}", "--no-state", *pin])
     gcs = Gcs(gport)
     try:
         gcs.set_param("VFO_PROFILE", 0)  # the paper's speed profile (45), as simulate() uses
@@ -143,43 +148,110 @@ def fly_sima(procs: Procs, profile_dir: Path | None = None) -> dict[str, float]:
         if profile_dir:
             for p in (sim, svc):
                 p.send_signal(signal.SIGUSR1)  # stop profiling
-        cpu = {k: _cpu_s(p.pid) - cpu0[k] for k, p in (("sim", sim), ("svc", svc))}
+        cpu = {k: tuple(b - a for a, b in zip(cpu0[k], _cpu_s(p.pid)))
+               for k, p in (("sim", sim), ("svc", svc))}
         ctx = {k: _ctx_switches(p.pid) - ctx0[k] for k, p in (("sim", sim), ("svc", svc))}
         sim_s = float(m.group(1))
     finally:
         gcs.close()
         procs.stop(svc)
         procs.stop(sim)
-    return {"speed": sim_s / wall, "sim_s": sim_s, "wall_s": wall, "sim_cpu_s": cpu["sim"],
-            "svc_cpu_s": cpu["svc"], "steps": sim_s * RATE_HZ, "sim_ctx": ctx["sim"],
-            "svc_ctx": ctx["svc"]}
+    return {"speed": sim_s / wall, "sim_s": sim_s, "wall_s": wall, "sim_cpu_s": sum(cpu["sim"]),
+            "svc_cpu_s": sum(cpu["svc"]), "sim_sys_s": cpu["sim"][1], "svc_sys_s": cpu["svc"][1],
+            "steps": sim_s * RATE_HZ, "sim_ctx": ctx["sim"], "svc_ctx": ctx["svc"]}
+
+
+def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
+    """pymavlink's CPU per hot message in this process, us (median of `repeat`): each lockstep
+    step the simulator encodes an ODOMETRY and decodes a SET_POSITION_TARGET_LOCAL_NED, and the
+    service the other way round."""
+    import timeit
+
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    tx = mav.MAVLink(None, 1, 1)
+    rx = mav.MAVLink(None, 1, 191)
+    rx.robust_parsing = True
+    nan21 = [float("nan")] * 21
+
+    def odometry() -> bytes:
+        return mav.MAVLink_odometry_message(
+            123456000, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, 1.0, 2.0, 0.0,
+            [1.0, 0.0, 0.0, 0.0], 0.5, 0.0, 0.0, 0.0, 0.0, 0.1, nan21, nan21, 0, 0, 0).pack(tx)
+
+    def setpoint() -> bytes:
+        return mav.MAVLink_set_position_target_local_ned_message(
+            123456, 1, 1, mav.MAV_FRAME_BODY_NED, 0x05C7, 0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0,
+            0.3).pack(tx)
+
+    frames = {"ODOMETRY": odometry(), "SET_POSITION_TARGET_LOCAL_NED": setpoint()}
+    out = {}
+    for name, make in (("ODOMETRY", odometry), ("SET_POSITION_TARGET_LOCAL_NED", setpoint)):
+        frame = frames[name]
+        out[f"encode {name}"] = median(timeit.repeat(make, number=number, repeat=repeat)
+                                       ) / number * 1e6
+        out[f"decode {name}"] = median(timeit.repeat(lambda f=frame: rx.parse_buffer(f),
+                                                     number=number, repeat=repeat)) / number * 1e6
+    return out
+
+
+def _flight_note(label: str, flights: list[dict[str, float]]) -> str:
+    f = sorted(flights, key=lambda f: f["speed"])[len(flights) // 2]
+    n = f["steps"]
+    each = ", ".join(f"{g['speed']:.0f}x" for g in flights)
+    return (f"{label}: median of {len(flights)} ({each}); {f['sim_s']:.2f} sim s in {f['wall_s']:.2f} wall s = "
+            f"{f['wall_s'] / n * 1e3:.3f} ms per 20 ms step; CPU per step (of it in the kernel): "
+            f"sim {f['sim_cpu_s'] / n * 1e3:.3f} ({f['sim_sys_s'] / n * 1e3:.3f}) ms, service "
+            f"{f['svc_cpu_s'] / n * 1e3:.3f} ({f['svc_sys_s'] / n * 1e3:.3f}) ms; context "
+            f"switches per step: sim {f['sim_ctx'] / n:.1f}, service {f['svc_ctx'] / n:.1f}")
 
 
 def bench_lockstep(cfg: BenchConfig) -> Result:
+    """Headline: both processes on one CPU, as `vfo-rt demo --lockstep` runs them; what-if: the
+    OS placing them (flights alternate, so both see the same machine)."""
     from tools.bench_control import sima_sim_speed
+    from vfo_rt.affinity import lockstep_cpu
 
     runs = 1 if cfg.quick else 3
-    flights = []
+    cpu = lockstep_cpu()
+    pinned: list[dict[str, float]] = []
+    free: list[dict[str, float]] = []
     for _ in range(runs):
         with processes() as procs:
-            flights.append(fly_sima(procs))
-    speed = median([f["speed"] for f in flights])
-    f = sorted(flights, key=lambda f: f["speed"])[len(flights) // 2]
+            pinned.append(fly_sima(procs, cpu=cpu))
+        if cpu is not None:
+            with processes() as procs:
+                free.append(fly_sima(procs))
+    speed = median([f["speed"] for f in pinned])
     base = median([sima_sim_speed(RATE_HZ)[0] for _ in range(3)])
-    res = Result([Row("lockstep SimA 50 Hz via vfo-sim + vfo-rt, sim s per wall s", speed, "x",
-                      base, "in-process simulate()", at_least(50.0, ">= 50x"))])
-    per_step_ms = f["wall_s"] / f["steps"] * 1e3
+    where = "one CPU, as vfo-rt demo" if cpu is not None else "one CPU here"
+    res = Result([Row(f"lockstep SimA 50 Hz via vfo-sim + vfo-rt ({where}), sim s per wall s",
+                      speed, "x", base, "in-process simulate()", at_least(50.0, ">= 50x"))])
+    if free:
+        res.rows.append(Row("what-if: lockstep with the OS placing the two processes",
+                            median([f["speed"] for f in free]), "x", speed, "on one CPU"))
+    res.notes.append(_flight_note(f"lockstep on CPU {cpu}" if cpu is not None else "lockstep",
+                                  pinned))
+    if free:
+        res.notes.append(_flight_note("lockstep placed by the OS", free))
+    costs = mavlink_costs_us()
+    f = sorted(pinned, key=lambda f: f["speed"])[len(pinned) // 2]
+    svc_us = f["svc_cpu_s"] / f["steps"] * 1e6
+    sim_us = f["sim_cpu_s"] / f["steps"] * 1e6
+    svc_mav = costs["decode ODOMETRY"] + costs["encode SET_POSITION_TARGET_LOCAL_NED"]
+    sim_mav = costs["encode ODOMETRY"] + costs["decode SET_POSITION_TARGET_LOCAL_NED"]
     res.notes.append(
-        f"lockstep: median of {runs}; {f['sim_s']:.2f} sim s in {f['wall_s']:.2f} wall s = "
-        f"{per_step_ms:.3f} ms per 20 ms step; CPU per step: sim {f['sim_cpu_s'] / f['steps'] * 1e3:.3f}"
-        f" ms, service {f['svc_cpu_s'] / f['steps'] * 1e3:.3f} ms; context switches per step: "
-        f"sim {f['sim_ctx'] / f['steps']:.1f}, service {f['svc_ctx'] / f['steps']:.1f}")
+        "lockstep: pymavlink per message in this process, us: " + ", ".join(
+            f"{k} {v:.1f}" for k, v in costs.items()) + f"; so MAVLink coding is at least "
+        f"{svc_mav:.0f} of the service's {svc_us:.0f} us per step and {sim_mav:.0f} of the "
+        f"simulator's {sim_us:.0f} us (plus the 10 Hz pose messages)")
     if not cfg.quick:
         with processes() as procs, tempfile.TemporaryDirectory() as tmp:
-            pf = fly_sima(procs, Path(tmp))
+            pf = fly_sima(procs, Path(tmp), cpu=cpu)
             for name, who in (("svc", "vfo-rt"), ("sim", "vfo-sim")):
                 st = pstats.Stats(str(Path(tmp) / f"{name}.prof"))
                 parts = describe(st, per=pf["steps"], unit="us/step")
                 res.notes.append(f"lockstep CPU profile of {who} (cProfile, {pf['speed']:.1f}x "
-                                 f"while profiled): {parts}")
+                                 f"while profiled; it inflates many small calls, so decode's "
+                                 f"share reads high): {parts}")
     return res

@@ -43,6 +43,7 @@ from tools.bench_common import (
     processes,
     start_sim,
 )
+from vfo_rt import affinity
 from vfo_rt.clock import WallClock
 
 RATES = (50.0, 100.0, 200.0, 500.0)
@@ -97,15 +98,18 @@ def coinciding(overruns: list[tuple[float, float]], stalls: list[tuple[float, fl
 
 
 def _rig(procs: Procs, rate_hz: float, state_dir: Path, wall: Any = None,
-         phase_lock: bool | None = None) -> tuple[Any, socket.socket]:
+         phase_lock: bool | None = None, sim_cpus: str | None = None
+         ) -> tuple[Any, socket.socket]:
     """A Service flying laps (lap_items) against a fresh real-time vfo-sim; returns (service,
     telemetry sink).
-    wall: the Service's wall clock (None: its default); phase_lock: None = the default."""
+    wall: the Service's wall clock (None: its default); phase_lock: None = the default;
+    sim_cpus: vfo-sim --cpus."""
     from vfo_rt.links import open_link
     from vfo_rt.service import COMPANION_COMPID, Service, ServiceConfig
     from vfo_rt.state_store import StateStore
 
-    _sim, port = start_sim(procs, f"--odom-rate={rate_hz:g}", start=(0.0, 0.0, 0.0))
+    pin = [f"--cpus={sim_cpus}"] if sim_cpus else []
+    _sim, port = start_sim(procs, f"--odom-rate={rate_hz:g}", *pin, start=(0.0, 0.0, 0.0))
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     sink.setblocking(False)
@@ -174,12 +178,16 @@ def realtime(on: bool) -> Iterator[None]:
 
 
 def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = False,
-                 floor: bool = False) -> LoopRun:
+                 floor: bool = False, isolate: bool = False) -> LoopRun:
     """The Service's own run() loop for `seconds` (fifo: under SCHED_FIFO, a what-if; floor:
     with a bare clock loop at the same rate in another process meanwhile, so both see the same
-    machine)."""
-    with processes() as procs, tempfile.TemporaryDirectory() as tmp:
-        svc, sink = _rig(procs, rate_hz, Path(tmp), wall)
+    machine; isolate: the service on a CPU of its own and the simulator on the others, as
+    `vfo-rt run --cpus` would place it on a robot, a what-if)."""
+    allowed = affinity.allowed_cpus()
+    own = max(allowed) if isolate and allowed and len(allowed) > 1 else None
+    rest = affinity.format_cpus(allowed - {own}) if allowed and own is not None else None
+    with processes() as procs, tempfile.TemporaryDirectory() as tmp, _pinned(own, allowed):
+        svc, sink = _rig(procs, rate_hz, Path(tmp), wall, sim_cpus=rest)
         try:
             svc.stats.reset()
             n = round(seconds * rate_hz)
@@ -203,6 +211,21 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
         finally:
             svc.close()
             sink.close()
+
+
+@contextmanager
+def _pinned(cpu: int | None, allowed: frozenset[int] | None) -> Iterator[None]:
+    """This process on `cpu` while inside (None: unchanged), back to `allowed` afterwards."""
+    from vfo_rt.affinity import pin_process
+
+    if cpu is None or allowed is None:
+        yield
+        return
+    pin_process(frozenset({cpu}))
+    try:
+        yield
+    finally:
+        pin_process(allowed)
 
 
 def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
@@ -510,6 +533,20 @@ def bench_loop(cfg: BenchConfig) -> Result:
                 f"{rt.err_max_s * 1e3:.3f} ms, overruns {rt.overruns}, CPU {rt.cpu_share * 100:.2f} %")
         else:
             res.notes.append("what-if SCHED_FIFO skipped: no permission to set it")
+        if len(affinity.allowed_cpus() or ()) > 1:
+            iso = median_run([_service_run(100.0, secs, isolate=True)
+                              for _ in range(3 if not cfg.quick else 1)])
+            res.rows += [
+                Row("what-if: loop 100 Hz period error p99, own CPU (--cpus)", iso.err_p99_s,
+                    "ms", svc100.err_p99_s, "as is", scale=1e3),
+                Row("what-if: loop 100 Hz period error p99.9, own CPU (--cpus)",
+                    iso.err_p999_s, "ms", svc100.err_p999_s, "as is", scale=1e3),
+            ]
+            res.notes.append(
+                f"what-if own CPU (service on its own CPU, vfo-sim on the other; median of "
+                f"{3 if not cfg.quick else 1}) at 100 Hz: err p99 {iso.err_p99_s * 1e3:.4f} ms "
+                f"p99.9 {iso.err_p999_s * 1e3:.4f} ms max {iso.err_max_s * 1e3:.3f} ms, overruns "
+                f"{iso.overruns}, CPU {iso.cpu_share * 100:.2f} %")
         for k, v in hot_path().items():
             res.rows.append(Row(f"hot path per tick: {k}", v, "us CPU"))
         jobs, prof = breakdown(100.0, 2.0 if cfg.quick else 5.0)

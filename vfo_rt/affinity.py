@@ -40,15 +40,19 @@ def allowed_cpus() -> frozenset[int] | None:
 
 def pin_process(cpus: frozenset[int]) -> None:
     """Run this process (all its threads, and those it starts later) on `cpus` only. Raises
-    ValueError naming the CPUs that exist when the set is not allowed here (cpuset, missing
-    CPU, no OS support)."""
-    allowed = allowed_cpus()
-    if allowed is None:
+    ValueError with the CPUs that exist when the set names another one or the OS refuses it
+    (a cpuset without them, no affinity call)."""
+    if not hasattr(os, "sched_setaffinity"):
         raise ValueError("--cpus: this operating system has no CPU affinity call")
-    if not cpus or not cpus <= allowed:
-        raise ValueError(f"--cpus {format_cpus(cpus)}: this process may use CPUs "
-                         f"{format_cpus(allowed)}")
-    os.sched_setaffinity(0, cpus)
+    n = os.cpu_count() or 1
+    if not cpus or max(cpus) >= n:
+        raise ValueError(f"--cpus {format_cpus(cpus)}: this computer has CPUs "
+                         f"{format_cpus(set(range(n)))}")
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as exc:  # EINVAL: none of them in this process's cpuset
+        raise ValueError(f"--cpus {format_cpus(cpus)}: refused ({exc.strerror}); this process "
+                         f"runs on CPUs {format_cpus(allowed_cpus() or set())}") from None
     # Threads started at import (numpy's BLAS pool) keep their own mask: set each one's too.
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
