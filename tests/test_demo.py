@@ -81,8 +81,11 @@ def test_demo_lockstep_sima(tmp_path: Path) -> None:
 def test_demo_ctrl_c_stops_its_children(tmp_path: Path) -> None:
     out = tmp_path / "int"
     # Real time, so the run is still going when interrupted.
+    # SIGINT back to its default in the child: under a shell's background job (`pytest &`) it is
+    # inherited as ignored, and Python then installs no KeyboardInterrupt handler at all.
     p = subprocess.Popen(_demo(out, "--mission", "simB"), stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
+                         stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines: list[str] = []
     pids = None
     try:
