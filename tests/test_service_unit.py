@@ -294,8 +294,12 @@ def test_request_message_and_intervals(rig: Rig):
     mark = len(r.got)
     r.tick(20)
     assert r.msgs("ATTITUDE", mark) == []
+    mark = len(r.got)
     assert r.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 99999, 1000).result == UNS
+    assert r.command(mav.MAV_CMD_REQUEST_MESSAGE, 99999).result == UNS
+    assert r.msgs("STATUSTEXT", mark) == []  # a station's probe: the ACK says it, quietly
     assert r.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, -5).result == DEN
+    assert [t.text for t in r.msgs("STATUSTEXT", mark)] == ["Bad message interval"]
 
 
 def test_unknown_command_is_unsupported(rig: Rig):

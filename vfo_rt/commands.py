@@ -46,8 +46,7 @@ class CommandServer:
             c.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             c.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
-            c.MAV_CMD_GET_HOME_POSITION: self._home,  # older ground stations (MAVProxy) ask so
-            c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated, still sent by some GCSes
+            c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated; MAVProxy still asks so
         }
         self.refused = 0
 
@@ -106,7 +105,9 @@ class CommandServer:
     def _request_message(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         msg_id = _int(msg.param1)
         r, replies = self.control.request_message(msg_id, peer)
-        return r, "" if r == mav.MAV_RESULT_ACCEPTED else f"message {msg_id} not available", replies
+        # An unknown id is a station's probe: the ACK's UNSUPPORTED says it, no STATUSTEXT.
+        failed = r not in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_UNSUPPORTED)
+        return r, f"message {msg_id} not available yet" if failed else "", replies
 
     def _capabilities(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, peer)

@@ -399,7 +399,9 @@ class Service:
 
     def set_message_interval(self, msg_id: int, interval_us: float) -> Result:
         if msg_id not in self._builders:
-            return UNSUPPORTED, f"Stream {msg_id} not available"
+            # No STATUSTEXT: stations probe for streams by themselves (MAVSDK asks for
+            # EXTENDED_SYS_STATE at connect), and the ACK already says UNSUPPORTED.
+            return UNSUPPORTED, ""
         if interval_us == -1:
             self._streams[msg_id] = math.inf
         elif interval_us == 0:
