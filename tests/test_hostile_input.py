@@ -181,3 +181,23 @@ def test_refusals_are_the_protocols():
     assert macks and macks[0].type == mav.MAV_MISSION_NO_SPACE
     texts = [m.text for m in out if m.get_type() == "STATUSTEXT"]
     assert any("VFO_KP" in t for t in texts) and any("NO_SUCH" in t for t in texts)
+
+
+def test_structured_frames_with_hostile_fields_keep_the_invariants():
+    """tools.fuzz --structured, seeded and short: well-formed frames (uploads included) whose
+    fields come from random bytes; the service may change state, never break an invariant."""
+    from tools.fuzz import invariants, structured_frames, structured_input, structured_state
+
+    state = structured_state()
+    svc = state[0]
+    rnd = random.Random(7)
+    frames = 0
+    for _ in range(3000):
+        data = rnd.randbytes(rnd.randint(1, 200))
+        frames += len(structured_frames(data, state[3], state[4]))
+        structured_input(state, data)  # raises AssertionError naming the input on a violation
+    assert frames > 6000
+    assert invariants(svc) is None
+    # the check can fail: a parameter forced out of its range is caught
+    svc.params._values["VFO_KP"] = -1.0
+    assert "VFO_KP" in (invariants(svc) or "")

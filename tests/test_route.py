@@ -83,3 +83,14 @@ def test_bad_sequence_refused():
     with pytest.raises(RouteError) as ei:
         build_route([home(), wp(2, 1.0, 1.0)], S)
     assert ei.value.result == mav.MAV_MISSION_INVALID_SEQUENCE
+
+
+@pytest.mark.parametrize("lat, lon", [(-152.6, 16.9), (90.0, 0.0), (52.4, 181.0)])
+def test_a_global_home_row_that_is_no_place_is_refused_as_item_0(lat, lon):
+    items = [MissionItem(0, mav.MAV_FRAME_GLOBAL, 16, x=lat, y=lon),
+             wp(1, 52.4, 16.95, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT),
+             wp(2, 52.40001, 16.95, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT)]
+    with pytest.raises(RouteError) as ei:
+        build_route(items, S)
+    assert ei.value.seq == 0 and ei.value.result == mav.MAV_MISSION_INVALID_PARAM5_X
+    assert "home" in str(ei.value)

@@ -19,6 +19,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt.geo import valid_origin
+
 ROVER_HOLD, ROVER_GUIDED = 4, 15
 SETPOINT_TYPE_MASK = 0x05E7  # ArduPilot Rover "velocity + yaw rate": vx, vy, yaw_rate used
 COMMAND_RETRY_S = 0.5
@@ -110,6 +112,8 @@ class FirmwareSide:
         return False
 
     def _set_origin(self, lat: float, lon: float) -> None:
+        if not valid_origin(lat, lon):  # garbage or a pole: no frame to plan global missions in
+            return
         if self.origin_latlon != (lat, lon):
             self.origin_latlon = (lat, lon)
             self.events.append(EV_ORIGIN)

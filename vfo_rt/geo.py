@@ -12,6 +12,11 @@ EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius
 _MAX_ABS_LAT_DEG = 89.9  # beyond this the east scale cos(lat0) degenerates
 
 
+def valid_origin(lat_deg: float, lon_deg: float) -> bool:
+    """May this point be a home / local origin here (finite, not at a pole, lon in range)?"""
+    return abs(lat_deg) <= _MAX_ABS_LAT_DEG and abs(lon_deg) <= 180.0  # False for NaN too
+
+
 def _east_scale(lat0_deg: float) -> float:
     if not abs(lat0_deg) <= _MAX_ABS_LAT_DEG:  # also rejects NaN
         raise ValueError(f"home latitude {lat0_deg!r} too close to a pole (or not finite)")

@@ -105,6 +105,7 @@ class MissionServer:
         self.max_retries = max_retries
         self._mission: list[MissionItem] = []
         self._current = 0
+        self.validator_errors = 0  # validator bugs caught (each a refusal): must stay 0
         self._upload: _Upload | None = None
         self._finished: _Finished | None = None
         self._handlers: dict[str, Callable[[Any, float], list[Outgoing]]] = {
@@ -259,6 +260,7 @@ class MissionServer:
         except Exception as exc:
             # A validator bug must not take the link down; the old mission stays active.
             log.exception("mission validator failed")
+            self.validator_errors += 1
             self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ERROR)
             return self._refuse(
                 up.peer, mav.MAV_MISSION_ERROR, f"Mission rejected: internal {type(exc).__name__}"

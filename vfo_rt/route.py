@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.geo import latlon_to_ned
+from vfo_rt.geo import latlon_to_ned, valid_origin
 from vfo_rt.mission import GLOBAL_FRAMES, LOCAL_FRAMES, MissionItem
 from vfo_rt.planner import Plan, VfoInputError, Waypoint, plan
 
@@ -88,6 +88,10 @@ def build_route(
     home = items[0]
     if origin_latlon is None and home.is_global and _finite(home.x) and _finite(home.y):
         if abs(home.x) > 1e-9 or abs(home.y) > 1e-9:
+            if not valid_origin(home.x, home.y):  # it would be the origin of every way-point
+                raise RouteError(0, mav.MAV_MISSION_INVALID_PARAM5_X,
+                                 f"home ({home.x:g}, {home.y:g}) is not a usable latitude, "
+                                 "longitude (|lat| <= 89.9, |lon| <= 180)")
             origin_latlon = (home.x, home.y)
 
     sgn, u2 = 1, settings.u2_mps

@@ -31,6 +31,7 @@ from vfo_rt.clock import Clock, Deadlines, LoopStats, WallClock
 from vfo_rt.commands import CommandServer, Result
 from vfo_rt.controller import ControllerConfig, Limits, VfoController
 from vfo_rt.firmware import FirmwareSide
+from vfo_rt.geo import valid_origin
 from vfo_rt.links import Link
 from vfo_rt.mission import MissionItem
 from vfo_rt.mission_protocol import MissionRejected, MissionServer
@@ -185,6 +186,8 @@ class Service:
         try:
             origin = saved.get("origin")
             self._saved_origin = (float(origin[0]), float(origin[1])) if origin else None
+            if self._saved_origin is not None and not valid_origin(*self._saved_origin):
+                self._saved_origin = None  # a damaged state file: wait for the firmware's
             items = [MissionItem(**d) for d in saved.get("items", [])]
             current = int(saved.get("current", 0))
             route = self._validate_mission(items)
