@@ -178,14 +178,16 @@ def realtime(on: bool) -> Iterator[None]:
 
 
 def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = False,
-                 floor: bool = False, isolate: bool = False) -> LoopRun:
+                 floor: bool = False, placement: str | None = None) -> LoopRun:
     """The Service's own run() loop for `seconds` (fifo: under SCHED_FIFO, a what-if; floor:
     with a bare clock loop at the same rate in another process meanwhile, so both see the same
-    machine; isolate: the service on a CPU of its own and the simulator on the others, as
-    `vfo-rt run --cpus` would place it on a robot, a what-if)."""
+    machine; placement, a what-if with `vfo-rt run --cpus` / `vfo-sim --cpus`: "own" puts the
+    service on a CPU of its own and the simulator on the others, "shared" both on one CPU)."""
     allowed = affinity.allowed_cpus()
-    own = max(allowed) if isolate and allowed and len(allowed) > 1 else None
-    rest = affinity.format_cpus(allowed - {own}) if allowed and own is not None else None
+    own = max(allowed) if placement and allowed and len(allowed) > 1 else None
+    rest = None
+    if allowed and own is not None:
+        rest = str(own) if placement == "shared" else affinity.format_cpus(allowed - {own})
     with processes() as procs, tempfile.TemporaryDirectory() as tmp, _pinned(own, allowed):
         svc, sink = _rig(procs, rate_hz, Path(tmp), wall, sim_cpus=rest)
         try:
@@ -534,19 +536,23 @@ def bench_loop(cfg: BenchConfig) -> Result:
         else:
             res.notes.append("what-if SCHED_FIFO skipped: no permission to set it")
         if len(affinity.allowed_cpus() or ()) > 1:
-            iso = median_run([_service_run(100.0, secs, isolate=True)
-                              for _ in range(3 if not cfg.quick else 1)])
-            res.rows += [
-                Row("what-if: loop 100 Hz period error p99, own CPU (--cpus)", iso.err_p99_s,
-                    "ms", svc100.err_p99_s, "as is", scale=1e3),
-                Row("what-if: loop 100 Hz period error p99.9, own CPU (--cpus)",
-                    iso.err_p999_s, "ms", svc100.err_p999_s, "as is", scale=1e3),
-            ]
-            res.notes.append(
-                f"what-if own CPU (service on its own CPU, vfo-sim on the other; median of "
-                f"{3 if not cfg.quick else 1}) at 100 Hz: err p99 {iso.err_p99_s * 1e3:.4f} ms "
-                f"p99.9 {iso.err_p999_s * 1e3:.4f} ms max {iso.err_max_s * 1e3:.3f} ms, overruns "
-                f"{iso.overruns}, CPU {iso.cpu_share * 100:.2f} %")
+            n_iso = 3 if not cfg.quick else 1
+            for placement, label, text in (
+                    ("own", "own CPU (--cpus)", "service on its own CPU, vfo-sim on the other"),
+                    ("shared", "one CPU with the simulator", "service and vfo-sim on one CPU")):
+                iso = median_run([_service_run(100.0, secs, placement=placement)
+                                  for _ in range(n_iso)])
+                res.rows += [
+                    Row(f"what-if: loop 100 Hz period error p99, {label}", iso.err_p99_s, "ms",
+                        svc100.err_p99_s, "as is", scale=1e3),
+                    Row(f"what-if: loop 100 Hz period error p99.9, {label}", iso.err_p999_s,
+                        "ms", svc100.err_p999_s, "as is", scale=1e3),
+                ]
+                res.notes.append(
+                    f"what-if {text} (median of {n_iso}) at 100 Hz: err p99 "
+                    f"{iso.err_p99_s * 1e3:.4f} ms p99.9 {iso.err_p999_s * 1e3:.4f} ms max "
+                    f"{iso.err_max_s * 1e3:.3f} ms, overruns {iso.overruns}, CPU "
+                    f"{iso.cpu_share * 100:.2f} %, steal {iso.steal_s * 1e3:.0f} ms")
         for k, v in hot_path().items():
             res.rows.append(Row(f"hot path per tick: {k}", v, "us CPU"))
         jobs, prof = breakdown(100.0, 2.0 if cfg.quick else 5.0)
