@@ -12,7 +12,7 @@ import pytest
 
 from tests.e2e import Processes, start_service, start_sim
 from vfo_rt import affinity
-from vfo_rt.demo import DemoConfig, load_mission, pin_argv, service_argv, sim_argv
+from vfo_rt.demo import DemoConfig, load_mission, pin_cpu, service_argv, sim_argv
 
 needs_affinity = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"),
                                     reason="no sched_setaffinity on this OS")
@@ -95,12 +95,13 @@ def test_a_bad_cpu_list_exits_with_a_reason(cmd, cpus):
 def test_demo_pins_both_children_in_lockstep_only(tmp_path):
     m = load_mission("simA")
     lock = DemoConfig(lockstep=True, out_dir=tmp_path)
-    pin = pin_argv(lock)
     cpu = affinity.lockstep_cpu()
-    assert pin == ([] if cpu is None else [f"--cpus={cpu}"])
+    assert pin_cpu(lock) == cpu
+    pin = [] if cpu is None else [f"--cpus={cpu}"]
     for argv in (sim_argv(lock, m), service_argv(lock, 5760, 14550)):
-        assert argv[-len(pin):] == pin if pin else not any(a.startswith("--cpus") for a in argv)
+        assert [a for a in argv if a.startswith("--cpus")] == pin
     for cfg in (DemoConfig(lockstep=True, pin_lockstep=False, out_dir=tmp_path),
                 DemoConfig(speedup=10.0, out_dir=tmp_path), DemoConfig(out_dir=tmp_path)):
+        assert pin_cpu(cfg) is None
         for argv in (sim_argv(cfg, m), service_argv(cfg, 5760, 14550)):
             assert not any(a.startswith("--cpus") for a in argv)

@@ -164,30 +164,25 @@ def fly_sima(procs: Procs, profile_dir: Path | None = None, cpu: int | None = No
 def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
     """pymavlink's CPU per hot message in this process, us (median of `repeat`): each lockstep
     step the simulator encodes an ODOMETRY and decodes a SET_POSITION_TARGET_LOCAL_NED, and the
-    service the other way round."""
+    service the other way round. The messages come from the simulator's and the service's own
+    builders."""
     import timeit
 
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
+    from firmware_sim.sensor import Sample
+    from firmware_sim.telemetry import odometry
+    from vfo_rt.firmware import FirmwareSide
+
     tx = mav.MAVLink(None, 1, 1)
     rx = mav.MAVLink(None, 1, 191)
     rx.robust_parsing = True
-    nan21 = [float("nan")] * 21
-
-    def odometry() -> bytes:
-        return mav.MAVLink_odometry_message(
-            123456000, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, 1.0, 2.0, 0.0,
-            [1.0, 0.0, 0.0, 0.0], 0.5, 0.0, 0.0, 0.0, 0.0, 0.1, nan21, nan21, 0, 0, 0).pack(tx)
-
-    def setpoint() -> bytes:
-        return mav.MAVLink_set_position_target_local_ned_message(
-            123456, 1, 1, mav.MAV_FRAME_BODY_NED, 0x05C7, 0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0,
-            0.3).pack(tx)
-
-    frames = {"ODOMETRY": odometry(), "SET_POSITION_TARGET_LOCAL_NED": setpoint()}
+    sample, fw = Sample(123456, 0.3, 1.0, 2.0, 0.4, 0.1), FirmwareSide(1)
     out = {}
-    for name, make in (("ODOMETRY", odometry), ("SET_POSITION_TARGET_LOCAL_NED", setpoint)):
-        frame = frames[name]
+    for name, make in (("ODOMETRY", lambda: odometry(sample).pack(tx)),
+                       ("SET_POSITION_TARGET_LOCAL_NED",
+                        lambda: fw.setpoint(0.1, 0.4, 123456).pack(tx))):
+        frame = bytes(make())
         out[f"encode {name}"] = median(timeit.repeat(make, number=number, repeat=repeat)
                                        ) / number * 1e6
         out[f"decode {name}"] = median(timeit.repeat(lambda f=frame: rx.parse_buffer(f),
@@ -195,8 +190,12 @@ def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
     return out
 
 
+def _median_flight(flights: list[dict[str, float]]) -> dict[str, float]:
+    return sorted(flights, key=lambda f: f["speed"])[len(flights) // 2]
+
+
 def _flight_note(label: str, flights: list[dict[str, float]]) -> str:
-    f = sorted(flights, key=lambda f: f["speed"])[len(flights) // 2]
+    f = _median_flight(flights)
     n = f["steps"]
     each = ", ".join(f"{g['speed']:.0f}x" for g in flights)
     return (f"{label}: median of {len(flights)} ({each}); {f['sim_s']:.2f} sim s in {f['wall_s']:.2f} wall s = "
@@ -235,7 +234,7 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
     if free:
         res.notes.append(_flight_note("lockstep placed by the OS", free))
     costs = mavlink_costs_us()
-    f = sorted(pinned, key=lambda f: f["speed"])[len(pinned) // 2]
+    f = _median_flight(pinned)
     svc_us = f["svc_cpu_s"] / f["steps"] * 1e6
     sim_us = f["sim_cpu_s"] / f["steps"] * 1e6
     svc_mav = costs["decode ODOMETRY"] + costs["encode SET_POSITION_TARGET_LOCAL_NED"]

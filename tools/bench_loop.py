@@ -218,16 +218,14 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
 @contextmanager
 def _pinned(cpu: int | None, allowed: frozenset[int] | None) -> Iterator[None]:
     """This process on `cpu` while inside (None: unchanged), back to `allowed` afterwards."""
-    from vfo_rt.affinity import pin_process
-
     if cpu is None or allowed is None:
         yield
         return
-    pin_process(frozenset({cpu}))
+    affinity.pin_process(frozenset({cpu}))
     try:
         yield
     finally:
-        pin_process(allowed)
+        affinity.pin_process(allowed)
 
 
 def _naive_run(rate_hz: float, seconds: float) -> LoopRun:

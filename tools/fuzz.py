@@ -18,6 +18,7 @@ being flown always the stored mission (a refused or partial upload leaves both a
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import random
 import struct
@@ -63,6 +64,7 @@ def one_input(state, data: bytes) -> None:
 
 
 # --- structured inputs ------------------------------------------------------------------------
+@functools.cache
 def _gcs_messages() -> list[Any]:
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -133,10 +135,7 @@ def _field(r: _Bytes, name: str, ftype: str, n: int, names: list[bytes]) -> Any:
     elif k < 160:
         v = hi if k & 1 else lo
     else:
-        size = struct.calcsize("<" + {"uint8_t": "B", "int8_t": "b", "uint16_t": "H",
-                                      "int16_t": "h", "uint32_t": "I", "int32_t": "i",
-                                      "uint64_t": "Q", "int64_t": "q"}[ftype])
-        v = int.from_bytes(r.take(size), "little", signed=lo < 0)
+        v = int.from_bytes(r.take((hi.bit_length() + 7) // 8), "little", signed=lo < 0)
     return max(lo, min(hi, v))
 
 

@@ -112,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if getattr(args, "cpus", None):
             from vfo_rt.affinity import parse_cpu_list, pin_process
 
-            pin_process(parse_cpu_list(args.cpus))  # before any thread starts: they inherit it
+            pin_process(parse_cpu_list(args.cpus))  # first: threads started later inherit it
         svc = build_service(args)
     except (ValueError, OSError) as exc:
         print(f"vfo-rt run: {exc}", file=sys.stderr)

@@ -212,12 +212,14 @@ def sim_argv(cfg: DemoConfig, m: Mission) -> list[str]:
     return argv + pin_argv(cfg)
 
 
+def pin_cpu(cfg: DemoConfig) -> int | None:
+    """The CPU for both children in lockstep: they take turns, so one CPU serves both and each
+    hand-over is a local switch rather than a cross-CPU wake-up (~1.2x faster here)."""
+    return lockstep_cpu() if cfg.lockstep and cfg.pin_lockstep else None
+
+
 def pin_argv(cfg: DemoConfig) -> list[str]:
-    """--cpus for both children in lockstep: they take turns, so one CPU serves both and each
-    hand-over is a local switch rather than a cross-CPU wake-up (~1.3x faster here)."""
-    if not (cfg.lockstep and cfg.pin_lockstep):
-        return []
-    cpu = lockstep_cpu()
+    cpu = pin_cpu(cfg)
     return [] if cpu is None else [f"--cpus={cpu}"]
 
 
@@ -521,8 +523,8 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
         (out / stale).unlink(missing_ok=True)
     clock = ("lockstep" if cfg.lockstep else f"{cfg.speedup:g}x" if cfg.speedup is not None
              else "real time")
-    if pin := pin_argv(cfg):
-        clock += f" (sim and service on CPU {pin[0].split('=')[1]})"
+    if (cpu := pin_cpu(cfg)) is not None:
+        clock += f" (sim and service on CPU {cpu})"
     say(f"demo: mission {cfg.mission} ({m.plan.n} way-points), start pose theta "
         f"{m.start[0]:g}, x {m.start[1]:g}, y {m.start[2]:g}; {cfg.rate_hz:g} Hz, {clock}; "
         f"output in {out}")
