@@ -1,8 +1,8 @@
 """Build hook: compile the VFO controller with mypyc when possible, else install pure Python.
 
-All metadata is in pyproject.toml. The controller source (vfo_rt/controller.py) is copied to
-vfo_rt/_controller_native.py with its SHA-256 appended and that copy is compiled, so the
-Python source stays the one implementation (vfo_rt/native.py picks the compiled copy only
+All metadata is in pyproject.toml. The controller source (vfo_rt/core/controller.py) is copied to
+vfo_rt/core/_controller_native.py with its SHA-256 appended and that copy is compiled, so the
+Python source stays the one implementation (vfo_rt/core/native.py picks the compiled copy only
 when its digest matches). Without mypy or a C compiler, or with VFO_RT_PURE_PYTHON=1, the
 install still succeeds and runs the same controller as Python (about 3x slower per step).
 """
@@ -18,8 +18,8 @@ from setuptools import setup
 from setuptools.command.build_ext import build_ext
 
 HERE = Path(__file__).resolve().parent
-SOURCE = Path("vfo_rt") / "controller.py"
-COPY = Path("vfo_rt") / "_controller_native.py"
+SOURCE = Path("vfo_rt") / "core" / "controller.py"
+COPY = Path("vfo_rt") / "core" / "_controller_native.py"
 
 
 def _warn(msg: str) -> None:

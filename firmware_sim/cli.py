@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     with ExitStack() as stack:
         try:
             if a.cpus:
-                from vfo_rt.affinity import parse_cpu_list, pin_process
+                from vfo_rt.io.affinity import parse_cpu_list, pin_process
 
                 pin_process(parse_cpu_list(a.cpus))
             vehicle = _make_vehicle(a)

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from vfo_rt.unicycle import step_exact
+from vfo_rt.core.unicycle import step_exact
 
 
 class Plant(Protocol):

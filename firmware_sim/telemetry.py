@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from firmware_sim.sensor import Sample
-from vfo_rt.geo import ned_to_latlon
-from vfo_rt.unicycle import wrap_pi
+from vfo_rt.core.geo import ned_to_latlon
+from vfo_rt.core.unicycle import wrap_pi
 
 NAN = float("nan")
 # MAVLink: an unknown covariance has NaN as its first element.

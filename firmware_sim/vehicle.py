@@ -24,7 +24,7 @@ from firmware_sim import telemetry as tm
 from firmware_sim.plant import Plant
 from firmware_sim.sensor import OdometrySensor, Sample
 from firmware_sim.streams import DATA_STREAMS, ODOMETRY, Streams
-from vfo_rt.mission_protocol import MissionServer
+from vfo_rt.mavlink.mission_server import MissionServer
 
 MODES = frozenset(tm.MODE_NAMES)
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks

@@ -6,7 +6,7 @@ import json
 from functools import cache
 from pathlib import Path
 
-from vfo_rt.planner import Plan, Waypoint, plan
+from vfo_rt.core.planner import Plan, Waypoint, plan
 
 _CANDIDATES = (
     Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_tables.json",

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from tests.e2e import Processes, start_service, start_sim
-from vfo_rt import affinity
-from vfo_rt.demo import DemoConfig, load_mission, pin_cpu, service_argv, sim_argv
+from vfo_rt.cli.demo import DemoConfig, load_mission, pin_cpu, service_argv, sim_argv
+from vfo_rt.io import affinity
 
 needs_affinity = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"),
                                     reason="no sched_setaffinity on this OS")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.clock import SimClock
-from vfo_rt.memlink import MemoryLink, encoder
-from vfo_rt.service import Service, ServiceConfig
+from vfo_rt.io.clock import SimClock
+from vfo_rt.io.memlink import MemoryLink, encoder
+from vfo_rt.service.service import Service, ServiceConfig
 
 
 def test_only_allowed_system_ids_change_state():

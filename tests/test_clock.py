@@ -8,7 +8,7 @@ import socket
 
 import pytest
 
-from vfo_rt.clock import Deadlines, LoopStats, SimClock, WallClock
+from vfo_rt.io.clock import Deadlines, LoopStats, SimClock, WallClock
 
 
 def test_sim_clock_moves_only_when_told() -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.firmware import EV_ORIGIN, FirmwareSide
+from vfo_rt.mavlink.firmware_side import EV_ORIGIN, FirmwareSide
 
 FW = mav.MAVLink(None, srcSystem=1, srcComponent=1)
 

@@ -11,8 +11,8 @@ from firmware_sim.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
 from firmware_sim.sensor import OdometrySensor, SensorParams
 from firmware_sim.streams import Streams
 from firmware_sim.vehicle import Vehicle, VehicleConfig
-from vfo_rt.geo import latlon_to_ned, ned_to_latlon
-from vfo_rt.unicycle import step_exact
+from vfo_rt.core.geo import latlon_to_ned, ned_to_latlon
+from vfo_rt.core.unicycle import step_exact
 
 GCS = (255, 190)
 MASK = 0x05E7

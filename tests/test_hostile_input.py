@@ -13,12 +13,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.clock import SimClock
-from vfo_rt.memlink import MemoryLink as ByteLink
-from vfo_rt.memlink import encoder, hostile_inputs, valid_frames
-from vfo_rt.mission import to_mission_item_int
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.service import Service, ServiceConfig
+from vfo_rt.io.clock import SimClock
+from vfo_rt.io.memlink import MemoryLink as ByteLink
+from vfo_rt.io.memlink import encoder, hostile_inputs, valid_frames
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import to_mission_item_int
+from vfo_rt.service.service import Service, ServiceConfig
 
 GCS = encoder(255, 190)
 FW = encoder(1, 1)

@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from vfo_rt.links import RECONNECT_S, Link, SerialLink, open_link
+from vfo_rt.io.links import RECONNECT_S, Link, SerialLink, open_link
 
 GCS = {"source_system": 255, "source_component": 190}
 VFO = {"source_system": 1, "source_component": 191}
@@ -362,7 +362,7 @@ def test_tcp_full_buffer_drops_whole_frames_only(opened) -> None:
 
 
 def test_partial_write_keeps_the_tail_and_drops_whole_frames() -> None:
-    from vfo_rt.links import _Stream
+    from vfo_rt.io.links import _Stream
 
     wire = bytearray()
     room = [5]  # bytes the "OS buffer" takes before it is full

@@ -7,8 +7,8 @@ import random
 
 import pytest
 
-from vfo_rt.clock import Deadlines
-from vfo_rt.loop import PhaseLock, _shift_grid
+from vfo_rt.io.clock import Deadlines
+from vfo_rt.service.loop import PhaseLock, _shift_grid
 
 
 def test_grid_moves_just_after_the_arrivals():

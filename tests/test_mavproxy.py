@@ -13,8 +13,8 @@ from dataclasses import replace
 import pytest
 
 from tests.e2e import Processes, free_port, start_sim
-from vfo_rt.geo import ned_to_latlon
-from vfo_rt.mission_files import builtin_mission, read_mission_file, write_mission_file
+from vfo_rt.core.geo import ned_to_latlon
+from vfo_rt.mission.files import builtin_mission, read_mission_file, write_mission_file
 
 MAVPROXY = shutil.which("mavproxy.py")
 HOME = (-35.363261, 149.165230)

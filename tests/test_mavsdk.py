@@ -27,8 +27,8 @@ from mavsdk.plugins.telemetry.telemetry import FlightMode, Telemetry  # noqa: E4
 
 from tests.e2e import Processes, start_sim  # noqa: E402
 from tools.procs import free_port  # noqa: E402
-from vfo_rt.geo import latlon_to_ned, ned_to_latlon  # noqa: E402
-from vfo_rt.mission_files import builtin_mission, read_mission_file  # noqa: E402
+from vfo_rt.core.geo import latlon_to_ned, ned_to_latlon  # noqa: E402
+from vfo_rt.mission.files import builtin_mission, read_mission_file  # noqa: E402
 
 GLOBAL_RELATIVE_ALT = 3  # MAV_FRAME_GLOBAL_RELATIVE_ALT: x, y = lat, lon * 1e7 in MISSION_ITEM_INT
 

@@ -10,7 +10,7 @@ import pytest
 from pymavlink import mavwp
 
 from tests.e2e import Processes, free_port, start_sim
-from vfo_rt.mission_files import builtin_mission, read_mission_file
+from vfo_rt.mission.files import builtin_mission, read_mission_file
 
 
 def mission_cli(*args: str) -> subprocess.CompletedProcess:
@@ -56,7 +56,7 @@ def test_upload_download_clear_on_the_service(service_port, tmp_path):
 
 
 def read_mission_file_text(text: str):
-    from vfo_rt.mission_files import parse_wpl
+    from vfo_rt.mission.files import parse_wpl
 
     return parse_wpl(text)
 

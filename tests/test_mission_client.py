@@ -16,8 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt import cli
-from vfo_rt.mission import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
-from vfo_rt.mission_client import (
+from vfo_rt.cli.mission_client import (
     MissionTransferError,
     clear,
     connect,
@@ -25,7 +24,8 @@ from vfo_rt.mission_client import (
     upload,
     wait_heartbeat,
 )
-from vfo_rt.mission_files import builtin_mission, parse_wpl, read_mission_file
+from vfo_rt.mission.files import builtin_mission, parse_wpl, read_mission_file
+from vfo_rt.mission.items import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
 
 MAX_RUN_S = 15.0  # a vehicle thread never outlives this, whatever a test does
 GCS = (255, 190)
@@ -357,7 +357,7 @@ def test_refusal_carries_the_vehicles_reason(
 def test_long_reasons_are_reassembled_from_chunks(
     gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
 ) -> None:
-    from vfo_rt.protocol_types import statustext
+    from vfo_rt.mavlink.types import statustext
 
     reason = "Mission rejected: item 7: coincides with the previous way-point (0.000 m apart)"
     vehicle = vehicle_factory(nack=mav.MAV_MISSION_INVALID)

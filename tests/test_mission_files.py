@@ -14,8 +14,7 @@ from hypothesis import strategies as st
 from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mission import MissionItem
-from vfo_rt.mission_files import (
+from vfo_rt.mission.files import (
     MissionFileError,
     builtin_mission,
     format_float,
@@ -27,6 +26,7 @@ from vfo_rt.mission_files import (
     resolve_mission,
     write_mission_file,
 )
+from vfo_rt.mission.items import MissionItem
 
 PAPER_WPS = [(-2.0, 3.0), (-1.0, 1.0), (0.0, 1.5), (1.0, 1.0), (1.5, 1.5)]
 FINAL_YAW_DEG = 89.954374  # 1.57 rad

@@ -9,15 +9,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mission import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
-from vfo_rt.mission_protocol import (
+from vfo_rt.mavlink.mission_server import (
     ITEM_TIMEOUT_S,
     MAX_RETRIES,
     NO_MISSION_TOTAL,
     MissionRejected,
     MissionServer,
 )
-from vfo_rt.protocol_types import Outgoing
+from vfo_rt.mavlink.types import Outgoing
+from vfo_rt.mission.items import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
 
 VEH = (1, 1)
 GCS = (255, 190)

@@ -22,11 +22,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import vfo_rt.controller as ctl_mod
+import vfo_rt.core.controller as ctl_mod
 from tests.paper import paper_plan, start_pose
-from vfo_rt import native
-from vfo_rt.planner import Waypoint, plan
-from vfo_rt.unicycle import step_exact, wrap_pi
+from vfo_rt.core import native
+from vfo_rt.core.planner import Waypoint, plan
+from vfo_rt.core.unicycle import step_exact, wrap_pi
 
 NAMES = ("Limits", "ControllerConfig", "Status", "VfoController", "scale_to_limits")
 
@@ -218,7 +218,7 @@ def test_pure_python_env_switches_the_compiled_controller_off():
     env = dict(os.environ, VFO_RT_PURE_PYTHON="1")
     out = subprocess.run(
         [sys.executable, "-c",
-         "import vfo_rt.controller as c; print(c.IMPLEMENTATION, c.VfoController.__module__)"],
+         "import vfo_rt.core.controller as c; print(c.IMPLEMENTATION, c.VfoController.__module__)"],
         env=env, capture_output=True, text=True, timeout=60, check=True,
     ).stdout.split()
-    assert out == ["python", "vfo_rt.controller"]
+    assert out == ["python", "vfo_rt.core.controller"]

@@ -8,8 +8,8 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.param_protocol import FTP_HEADER, ParamServer, ftp_refusal
-from vfo_rt.params import INT8, INT32, PARAM_DEFS, REAL32, ParamDef, ParamStore
+from vfo_rt.mavlink.param_server import FTP_HEADER, ParamServer, ftp_refusal
+from vfo_rt.mavlink.params import INT8, INT32, PARAM_DEFS, REAL32, ParamDef, ParamStore
 
 VEH = (1, 1)
 GCS = (255, 190)

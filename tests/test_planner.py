@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.paper import paper_plan, tables
-from vfo_rt.planner import VfoInputError, Waypoint, atan2c, plan, segment_bound_s
+from vfo_rt.core.planner import VfoInputError, Waypoint, atan2c, plan, segment_bound_s
 
 
 @pytest.mark.parametrize("sim", ["SimA", "SimB"])
@@ -70,7 +70,7 @@ def test_bad_input_is_refused_naming_item_and_rule(kwargs, item, rule):
 
 
 def test_k1_is_checked_by_the_controller_config():
-    from vfo_rt.controller import ControllerConfig
+    from vfo_rt.core.controller import ControllerConfig
 
     with pytest.raises(VfoInputError, match="k1 must be > 0"):
         ControllerConfig(k1=0.0)

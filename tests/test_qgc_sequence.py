@@ -11,9 +11,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, start_service, start_sim
-from vfo_rt.mission_client import download, upload
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.params import PARAM_DEFS
+from vfo_rt.cli.mission_client import download, upload
+from vfo_rt.mavlink.params import PARAM_DEFS
+from vfo_rt.mission.files import builtin_mission, read_mission_file
 
 
 @pytest.fixture

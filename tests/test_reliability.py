@@ -23,7 +23,7 @@ def all_succeed(res: ScenarioResult) -> None:
 
 # ---- pure helpers ---------------------------------------------------------------------------
 def test_random_missions_are_valid_and_compare_as_stored():
-    from vfo_rt.route import RouteSettings, build_route
+    from vfo_rt.mission.route import RouteSettings, build_route
 
     rng = random.Random(3)
     for n in (5, 12, 50):

@@ -3,10 +3,10 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.geo import ned_to_latlon
-from vfo_rt.mission import MissionItem
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.route import RouteError, RouteSettings, build_route
+from vfo_rt.core.geo import ned_to_latlon
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.route import RouteError, RouteSettings, build_route
 
 S = RouteSettings(kp=5.0, eta=3.5, u2_mps=0.4, eps_m=0.1)
 L = mav.MAV_FRAME_LOCAL_NED

@@ -13,9 +13,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, same_mission, start_service, start_sim
 from tests.paper import tables
-from vfo_rt.mission import to_mission_item_int
-from vfo_rt.mission_client import MissionTransferError, download, upload
-from vfo_rt.mission_files import builtin_mission, read_mission_file
+from vfo_rt.cli.mission_client import MissionTransferError, download, upload
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import to_mission_item_int
 
 START = "0,-4,3.5"
 

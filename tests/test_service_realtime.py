@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, start_service, start_sim
 from tests.paper import tables
-from vfo_rt.mission_client import upload
-from vfo_rt.mission_files import builtin_mission, read_mission_file
+from vfo_rt.cli.mission_client import upload
+from vfo_rt.mission.files import builtin_mission, read_mission_file
 
 START = "0,-4,3.5"
 SPEEDUP = "10"

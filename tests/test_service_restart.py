@@ -10,9 +10,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, free_port, same_mission, start_service
-from vfo_rt.mission_client import download, upload
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.state_store import StateStore
+from vfo_rt.cli.mission_client import download, upload
+from vfo_rt.io.state_store import StateStore
+from vfo_rt.mission.files import builtin_mission, read_mission_file
 
 
 def wait_saved(state_dir, timeout_s: float = 5.0) -> None:

@@ -19,11 +19,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from firmware_sim.plant import IdealPlant
 from firmware_sim.vehicle import Vehicle, VehicleConfig
-from vfo_rt.clock import SimClock
-from vfo_rt.links import Link
-from vfo_rt.mission import MissionItem, to_mission_item_int
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.service import Service, ServiceConfig
+from vfo_rt.io.clock import SimClock
+from vfo_rt.io.links import Link
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import MissionItem, to_mission_item_int
+from vfo_rt.service.service import Service, ServiceConfig
 
 FW = mav.MAVLink(None, srcSystem=1, srcComponent=1)
 GCS = mav.MAVLink(None, srcSystem=255, srcComponent=190)

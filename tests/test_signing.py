@@ -12,11 +12,10 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import Gcs, Processes, start_service, start_sim
-from vfo_rt.clock import SimClock
-from vfo_rt.memlink import MemoryLink as ByteLink
-from vfo_rt.memlink import encoder
-from vfo_rt.service import Service, ServiceConfig
-from vfo_rt.signing import (
+from vfo_rt.io.clock import SimClock
+from vfo_rt.io.memlink import MemoryLink as ByteLink
+from vfo_rt.io.memlink import encoder
+from vfo_rt.mavlink.signing import (
     SigningKeyError,
     key_from_passphrase,
     make_signing,
@@ -24,6 +23,7 @@ from vfo_rt.signing import (
     read_key,
     refused_count,
 )
+from vfo_rt.service.service import Service, ServiceConfig
 
 KEY = bytes(range(32))
 
@@ -42,7 +42,7 @@ def rig():
     clock = SimClock(10.0)
     gcs = ByteLink(1, 1)
     svc = Service(ServiceConfig(), ByteLink(1, 191), [gcs], clock=clock, wall=clock)
-    from vfo_rt.signing import enable_signing
+    from vfo_rt.mavlink.signing import enable_signing
 
     enable_signing(svc, KEY.hex().encode())
     return svc, gcs, clock

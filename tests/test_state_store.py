@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from vfo_rt.mission import MissionItem
-from vfo_rt.state_store import StateStore
+from vfo_rt.io.state_store import StateStore
+from vfo_rt.mission.items import MissionItem
 
 
 def test_round_trip_and_missing(tmp_path):

@@ -14,8 +14,8 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.links import open_link
-from vfo_rt.tlog import TlogWriter, attach_tlog
+from vfo_rt.io.links import open_link
+from vfo_rt.io.tlog import TlogWriter, attach_tlog
 
 T0 = 1_700_000_000.25  # an arbitrary Unix time, s
 

@@ -155,7 +155,7 @@ def vm_rss_kib(pid: int) -> int:
 
 # --- the paper's mission ---------------------------------------------------------------------
 def sima_items() -> list:
-    from vfo_rt.mission_files import builtin_mission, read_mission_file
+    from vfo_rt.mission.files import builtin_mission, read_mission_file
 
     return read_mission_file(builtin_mission("simA"))
 
@@ -165,7 +165,7 @@ def lap_items(laps: int = 3) -> list:
     origin, then `laps` times round a 4 m x 2 m rectangle (12 m a lap, 30 s at 0.4 m/s)."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from vfo_rt.mission import MissionItem
+    from vfo_rt.mission.items import MissionItem
 
     local, wp = mav.MAV_FRAME_LOCAL_NED, mav.MAV_CMD_NAV_WAYPOINT
     corners = [(4.0, 0.0), (4.0, 2.0), (0.0, 2.0), (0.0, 0.0)] * laps
@@ -176,7 +176,7 @@ def lap_items(laps: int = 3) -> list:
 
 def sima_plan():
     """The SimA plan with the paper's gains (kp 5, eta 3.5, U2 0.4, eps 5 mm from the file)."""
-    from vfo_rt.route import RouteSettings, build_route
+    from vfo_rt.mission.route import RouteSettings, build_route
 
     start = (SIMA_START[1], SIMA_START[2])
     route = build_route(sima_items(), RouteSettings(kp=5.0, eta=3.5, u2_mps=0.4), start_xy=start)

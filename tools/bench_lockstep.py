@@ -42,7 +42,7 @@ class Gcs:
     """A bare ground station: commands, parameter writes, STATUSTEXT with arrival times."""
 
     def __init__(self, port: int) -> None:
-        from vfo_rt import mission_client
+        from vfo_rt.cli import mission_client
 
         self.conn = mission_client.connect(f"udpout:127.0.0.1:{port}")
         self.texts: list[tuple[float, str]] = []
@@ -118,7 +118,7 @@ def fly_sima(procs: Procs, profile_dir: Path | None = None, cpu: int | None = No
     there (--cpus), as `vfo-rt demo --lockstep` does."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from vfo_rt import mission_client
+    from vfo_rt.cli import mission_client
 
     def prof(name: str) -> list[str]:
         return ["-m", "tools.bench_profile", str(profile_dir / name)] if profile_dir else []
@@ -172,7 +172,7 @@ def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
 
     from firmware_sim.sensor import Sample
     from firmware_sim.telemetry import odometry
-    from vfo_rt.firmware import FirmwareSide
+    from vfo_rt.mavlink.firmware_side import FirmwareSide
 
     tx = mav.MAVLink(None, 1, 1)
     rx = mav.MAVLink(None, 1, 191)
@@ -209,7 +209,7 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
     """Headline: both processes on one CPU, as `vfo-rt demo --lockstep` runs them; what-if: the
     OS placing them (flights alternate, so both see the same machine)."""
     from tools.bench_control import sima_sim_speed
-    from vfo_rt.affinity import lockstep_cpu
+    from vfo_rt.io.affinity import lockstep_cpu
 
     runs = 1 if cfg.quick else 3
     cpu = lockstep_cpu()

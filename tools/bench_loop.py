@@ -43,8 +43,8 @@ from tools.bench_common import (
     processes,
     start_sim,
 )
-from vfo_rt import affinity
-from vfo_rt.clock import WallClock
+from vfo_rt.io import affinity
+from vfo_rt.io.clock import WallClock
 
 RATES = (50.0, 100.0, 200.0, 500.0)
 MODE_AUTO = 10
@@ -104,9 +104,9 @@ def _rig(procs: Procs, rate_hz: float, state_dir: Path, wall: Any = None,
     telemetry sink).
     wall: the Service's wall clock (None: its default); phase_lock: None = the default;
     sim_cpus: vfo-sim --cpus."""
-    from vfo_rt.links import open_link
-    from vfo_rt.service import COMPANION_COMPID, Service, ServiceConfig
-    from vfo_rt.state_store import StateStore
+    from vfo_rt.io.links import open_link
+    from vfo_rt.io.state_store import StateStore
+    from vfo_rt.service.service import COMPANION_COMPID, Service, ServiceConfig
 
     pin = [f"--cpus={sim_cpus}"] if sim_cpus else []
     _sim, port = start_sim(procs, f"--odom-rate={rate_hz:g}", *pin, start=(0.0, 0.0, 0.0))
@@ -229,7 +229,7 @@ def _pinned(cpu: int | None, allowed: frozenset[int] | None) -> Iterator[None]:
 
 
 def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
-    from vfo_rt.clock import LoopStats
+    from vfo_rt.io.clock import LoopStats
 
     T = 1.0 / rate_hz
     with processes() as procs, tempfile.TemporaryDirectory() as tmp:
@@ -261,7 +261,7 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
 
 def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
     """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O."""
-    from vfo_rt.clock import Deadlines, LoopStats
+    from vfo_rt.io.clock import Deadlines, LoopStats
     wall = WallClock()
     T = 1.0 / rate_hz
     n = round(seconds * rate_hz)
@@ -373,8 +373,8 @@ def hot_path(repeats: int = 7, n: int = 2000) -> dict[str, float]:
 
     from tools.bench_common import sima_plan
     from tools.bench_control import sima_poses
-    from vfo_rt.controller import ControllerConfig, Limits, VfoController
-    from vfo_rt.firmware import FirmwareSide
+    from vfo_rt.core.controller import ControllerConfig, Limits, VfoController
+    from vfo_rt.mavlink.firmware_side import FirmwareSide
 
     enc = mav.MAVLink(None, 1, 1)
     odom = mav.MAVLink_odometry_message(
@@ -590,7 +590,7 @@ def _pct(values: list[float], p: float) -> float:
 
 # --- odometry age ---------------------------------------------------------------------------
 def has_phase_lock() -> bool:
-    from vfo_rt.service import ServiceConfig
+    from vfo_rt.service.service import ServiceConfig
 
     return "phase_lock" in ServiceConfig.__dataclass_fields__
 

@@ -35,7 +35,7 @@ def mission_items(n: int) -> list[Any]:
     """Home + n-1 NAV_WAYPOINTs in local NED, 0.5 m apart along a zigzag."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from vfo_rt.mission import MissionItem
+    from vfo_rt.mission.items import MissionItem
 
     local, wp = mav.MAV_FRAME_LOCAL_NED, mav.MAV_CMD_NAV_WAYPOINT
     items = [MissionItem(0, local, wp, x=0.0, y=0.0)]
@@ -45,7 +45,7 @@ def mission_items(n: int) -> list[Any]:
 
 
 def _connect(port: int) -> Any:
-    from vfo_rt import mission_client
+    from vfo_rt.cli import mission_client
 
     conn = mission_client.connect(f"udpout:127.0.0.1:{port}")
     if mission_client.wait_heartbeat(conn, 1, timeout_s=20.0) is None:
@@ -55,7 +55,7 @@ def _connect(port: int) -> Any:
 
 
 def _upload_s(conn: Any, items: list[Any]) -> float:
-    from vfo_rt import mission_client
+    from vfo_rt.cli import mission_client
 
     t0 = time.perf_counter()
     mission_client.upload(conn, items)
@@ -139,7 +139,7 @@ def responder(port: int) -> None:
     item in order with MISSION_REQUEST_INT, keep them, acknowledge the last one."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from vfo_rt import mission_client
+    from vfo_rt.cli import mission_client
 
     # mission_client.connect: a mavutil connection speaking MAVLink 2, as the client's is.
     conn = mission_client.connect(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)

@@ -28,9 +28,9 @@ CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
                         "ardupilotmega.py:send")),
     ("syscalls: socket I/O", ("of '_socket.socket'", "select.select", "select.epoll",
                               "'poll' of 'select", "time.sleep")),
-    ("controller maths", ("vfo_rt/controller.py", "vfo_rt/planner.py")),
-    ("links (vfo_rt/links.py)", ("vfo_rt/links.py",)),
-    ("clock wait/spin (vfo_rt/clock.py)", ("vfo_rt/clock.py",)),
+    ("controller maths", ("vfo_rt/core/controller.py", "vfo_rt/core/planner.py")),
+    ("links (vfo_rt/io/links.py)", ("vfo_rt/io/links.py",)),
+    ("clock wait/spin (vfo_rt/io/clock.py)", ("vfo_rt/io/clock.py",)),
     ("service logic (vfo_rt)", ("vfo_rt/",)),
     ("simulator logic (firmware_sim)", ("firmware_sim/",)),
 )

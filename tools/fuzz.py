@@ -26,11 +26,11 @@ import sys
 import time
 from typing import Any
 
-from vfo_rt.clock import SimClock
-from vfo_rt.memlink import MemoryLink, encoder, hostile_inputs
-from vfo_rt.mission import to_mission_item_int
-from vfo_rt.mission_files import builtin_mission, read_mission_file
-from vfo_rt.service import Service, ServiceConfig
+from vfo_rt.io.clock import SimClock
+from vfo_rt.io.memlink import MemoryLink, encoder, hostile_inputs
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import to_mission_item_int
+from vfo_rt.service.service import Service, ServiceConfig
 
 
 def make_service():
@@ -211,7 +211,7 @@ def structured_input(state: Any, data: bytes) -> None:
 
 
 def structured_state() -> Any:
-    from vfo_rt.memlink import encoder
+    from vfo_rt.io.memlink import encoder
 
     svc, gcs, clock = make_service()
     names = [n.encode() for n in svc.params.names()] + [b"", b"NOPE", b"VFO_KP\x00x"]

@@ -41,15 +41,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tools.fault_relay import TcpRelay, UdpRelay
 from tools.procs import free_port, stop_processes
-from vfo_rt.mission import GLOBAL_FRAMES, MissionItem
-from vfo_rt.mission_client import (
+from vfo_rt.cli.mission_client import (
     ITEM_TIMEOUT_S,
     MissionTransferError,
     connect,
     download,
     upload,
 )
-from vfo_rt.mission_files import builtin_mission, read_mission_file
+from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.mission.items import GLOBAL_FRAMES, MissionItem
 
 ROOT = Path(__file__).resolve().parents[1]
 LO = "127.0.0.1"
@@ -1068,7 +1068,7 @@ def _sigkill_trial(still_s: float, speedup: float) -> Trial:
 # ---- scenario 5b: state_store ---------------------------------------------------------------
 _SAVER = r"""
 import sys
-from vfo_rt.state_store import StateStore
+from vfo_rt.io.state_store import StateStore
 st = StateStore(sys.argv[1])
 prev = st.load("s")
 n = prev["n"] + 1 if isinstance(prev, dict) else 0
@@ -1084,13 +1084,13 @@ def state_store(kills: int = 20, *, seed: int = 1) -> ScenarioResult:
     and with every byte corrupted, load() must give the new or the previous copy; (b) a child
     process saving in a loop, SIGKILLed at random moments: load() gives a complete record,
     never older than the last one loaded."""
-    from vfo_rt.state_store import StateStore
+    from vfo_rt.io.state_store import StateStore
 
     t0 = time.monotonic()
     out: list[Trial] = []
     rng = random.Random(seed)
     tmp = Path(tempfile.mkdtemp(prefix="vfo-rel-state-"))
-    quiet = logging.getLogger("vfo_rt.state_store")
+    quiet = logging.getLogger("vfo_rt.io.state_store")
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # "using backup" is the expected outcome here, many times
     try:
@@ -1266,7 +1266,7 @@ def _slow_upload(
     result: dict[str, Any],
 ) -> None:
     """Upload answering each request only after delay_s; result['ack'] = final ACK type."""
-    from vfo_rt.mission import to_mission_item, to_mission_item_int
+    from vfo_rt.mission.items import to_mission_item, to_mission_item_int
 
     me = conn.source_system
     deadline = time.monotonic() + 10.0 + len(items) * (delay_s + 1.0)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mission import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
+from vfo_rt.mission.items import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
 
 ITEM_TIMEOUT_S = 1.5  # MAVLink mission protocol: default item/reply timeout
 ITEM_RETRIES = 5  # ... and number of re-sends before giving up

@@ -8,11 +8,11 @@ import math
 import sys
 from pathlib import Path
 
-from vfo_rt.controller import LIMIT_NAMES, PROFILES, ControllerConfig, Limits
-from vfo_rt.mission_files import MissionFileError, read_mission_file, resolve_mission
-from vfo_rt.planner import VfoInputError
-from vfo_rt.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.simulation import simulate
+from vfo_rt.core.controller import LIMIT_NAMES, PROFILES, ControllerConfig, Limits
+from vfo_rt.core.planner import VfoInputError
+from vfo_rt.core.simulation import simulate
+from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
+from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
 
 PAPER_MISSIONS = ("sima", "simb")
 
@@ -109,7 +109,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"predicted duration (sum of bounds (44), gamma=0): "
               f"{'-' if d is None else f'{d:.1f} s'}")
     if getattr(args, "plot", None):
-        from vfo_rt.plots import plot_plan
+        from vfo_rt.cli.plots import plot_plan
 
         plot_plan(p, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
@@ -166,7 +166,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if not res.complete:
             print(f"mission NOT complete within {args.t_max:g} s")
     if getattr(args, "plot", None):
-        from vfo_rt.plots import plot_run
+        from vfo_rt.cli.plots import plot_run
 
         plot_run(p, res.trace, args.plot, limit_names=LIMIT_NAMES)
         print(f"wrote {args.plot}", file=sys.stderr)

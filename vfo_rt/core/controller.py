@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from math import atan2, cos, hypot, isfinite, sin, sqrt
 
-from vfo_rt.planner import Plan, VfoInputError, check_gains
+from vfo_rt.core.planner import Plan, VfoInputError, check_gains
 
 PI = math.pi
 TWO_PI = 2.0 * math.pi
@@ -385,8 +385,8 @@ def scale_to_limits(u1: float, u2: float, wmax: float, vmax: float, half_track: 
 # The same source compiled with mypyc (see vfo_rt/native.py) replaces the classes above when it
 # is built and current; the compiled copy itself is a different module and skips this.
 IMPLEMENTATION, IMPLEMENTATION_NOTE = "python", "loaded under another module name"
-if __name__ == "vfo_rt.controller":
-    from vfo_rt.native import adopt
+if __name__ == "vfo_rt.core.controller":
+    from vfo_rt.core.native import adopt
 
     IMPLEMENTATION, IMPLEMENTATION_NOTE = adopt(
         globals(), ("Limits", "ControllerConfig", "Status", "VfoController", "scale_to_limits"))

@@ -25,24 +25,24 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt import firmware as fwe
-from vfo_rt import gcs_telemetry as tm
-from vfo_rt.clock import Clock, Deadlines, LoopStats, WallClock
-from vfo_rt.commands import CommandServer, Result
-from vfo_rt.controller import ControllerConfig, Limits, VfoController
-from vfo_rt.firmware import FirmwareSide
-from vfo_rt.geo import valid_origin
-from vfo_rt.links import Link
-from vfo_rt.mission import MissionItem
-from vfo_rt.mission_protocol import MissionRejected, MissionServer
-from vfo_rt.param_protocol import ParamServer
-from vfo_rt.params import ParamStore
-from vfo_rt.protocol_types import Outgoing, Peer, statustext
-from vfo_rt.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.scheduler import Scheduler
-from vfo_rt.state_store import BackgroundSaver, StateStore
+from vfo_rt.core.controller import ControllerConfig, Limits, VfoController
+from vfo_rt.core.geo import valid_origin
+from vfo_rt.io.clock import Clock, Deadlines, LoopStats, WallClock
+from vfo_rt.io.links import Link
+from vfo_rt.io.state_store import BackgroundSaver, StateStore
+from vfo_rt.mavlink import firmware_side as fwe
+from vfo_rt.mavlink import telemetry as tm
+from vfo_rt.mavlink.commands import CommandServer, Result
+from vfo_rt.mavlink.firmware_side import FirmwareSide
+from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
+from vfo_rt.mavlink.param_server import ParamServer
+from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink.types import Outgoing, Peer, statustext
+from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
+from vfo_rt.service.scheduler import Scheduler
 
-log = logging.getLogger("vfo_rt.service")
+log = logging.getLogger("vfo_rt.service.service")
 
 MODE_MANUAL, MODE_HOLD, MODE_AUTO, MODE_GUIDED = 0, 4, 10, 15
 MODE_NAMES = {MODE_MANUAL: "MANUAL", MODE_HOLD: "HOLD", MODE_AUTO: "AUTO", MODE_GUIDED: "GUIDED"}
@@ -834,7 +834,7 @@ class Service:
 
     def run(self, stop: Any = None, max_ticks: int | None = None) -> None:
         """Run until stop.is_set() (or max_ticks). Never raises for link trouble."""
-        from vfo_rt import loop
+        from vfo_rt.service import loop
 
         if self.cfg.clock == "vehicle":
             loop.run_vehicle_clock(self, stop, max_ticks)

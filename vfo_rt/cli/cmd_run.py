@@ -12,11 +12,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from vfo_rt.service import Service
+    from vfo_rt.service.service import Service
 
 
 def _default_state_dir() -> Path:
-    from vfo_rt.service import default_state_dir
+    from vfo_rt.service.service import default_state_dir
 
     return default_state_dir()
 
@@ -62,8 +62,8 @@ def _stored_sysid(state_dir: Path | None) -> int | None:
     """SYSID_THISMAV as persisted (it takes effect at the next start), validated."""
     if state_dir is None or not state_dir.is_dir():
         return None
-    from vfo_rt.params import ParamStore
-    from vfo_rt.state_store import StateStore
+    from vfo_rt.io.state_store import StateStore
+    from vfo_rt.mavlink.params import ParamStore
 
     saved = StateStore(state_dir).load("params")
     if not isinstance(saved, dict) or "SYSID_THISMAV" not in saved:
@@ -74,8 +74,8 @@ def _stored_sysid(state_dir: Path | None) -> int | None:
 
 
 def build_service(args: argparse.Namespace) -> Service:
-    from vfo_rt.links import open_link
-    from vfo_rt.service import COMPANION_COMPID, Service, ServiceConfig
+    from vfo_rt.io.links import open_link
+    from vfo_rt.service.service import COMPANION_COMPID, Service, ServiceConfig
 
     if args.rate_hz is not None and not 10 <= args.rate_hz <= 500:
         raise ValueError(f"--rate-hz must be in 10..500, got {args.rate_hz}")
@@ -95,11 +95,11 @@ def build_service(args: argparse.Namespace) -> Service:
            for u in (args.gcs or ["udpout:127.0.0.1:14550"])]
     svc = Service(cfg, vehicle, gcs)
     if getattr(args, "signing_key", None):
-        from vfo_rt.signing import enable_signing
+        from vfo_rt.mavlink.signing import enable_signing
 
         enable_signing(svc, args.signing_key.read_bytes())
     if getattr(args, "tlog", None):
-        from vfo_rt.tlog import attach_tlog
+        from vfo_rt.io.tlog import attach_tlog
 
         attach_tlog(svc, args.tlog)
     return svc
@@ -110,14 +110,14 @@ def cmd_run(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         if getattr(args, "cpus", None):
-            from vfo_rt.affinity import parse_cpu_list, pin_process
+            from vfo_rt.io.affinity import parse_cpu_list, pin_process
 
             pin_process(parse_cpu_list(args.cpus))  # first: threads started later inherit it
         svc = build_service(args)
     except (ValueError, OSError) as exc:
         print(f"vfo-rt run: {exc}", file=sys.stderr)
         return 2
-    from vfo_rt.controller import IMPLEMENTATION
+    from vfo_rt.core.controller import IMPLEMENTATION
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -22,7 +22,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-NATIVE_MODULE = "vfo_rt._controller_native"
+NATIVE_MODULE = "vfo_rt.core._controller_native"
 PURE_ENV = "VFO_RT_PURE_PYTHON"
 DIGEST_NAME = "SOURCE_SHA256"
 

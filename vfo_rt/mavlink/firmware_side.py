@@ -19,7 +19,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.geo import valid_origin
+from vfo_rt.core.geo import valid_origin
 
 ROVER_HOLD, ROVER_GUIDED = 4, 15
 SETPOINT_TYPE_MASK = 0x05E7  # ArduPilot Rover "velocity + yaw rate": vx, vy, yaw_rate used

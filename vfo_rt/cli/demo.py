@@ -25,12 +25,12 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.affinity import lockstep_cpu
-from vfo_rt.mission import MissionItem
-from vfo_rt.mission_files import read_mission_file, resolve_mission
-from vfo_rt.params import ParamStore
-from vfo_rt.planner import Plan
-from vfo_rt.route import RouteError, RouteSettings, build_route
+from vfo_rt.core.planner import Plan
+from vfo_rt.io.affinity import lockstep_cpu
+from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mission.files import read_mission_file, resolve_mission
+from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.route import RouteError, RouteSettings, build_route
 
 MODE_HOLD, MODE_AUTO = 4, 10
 SVC = (1, 1)  # the service's system / component id toward ground stations
@@ -62,7 +62,7 @@ class DemoConfig:
     timeout_s: float | None = None  # wall time for the driving phase; None: from the clock
     tlog: bool = True
     python: str = sys.executable
-    pin_lockstep: bool = True  # lockstep: the sim and the service on one CPU (vfo_rt.affinity)
+    pin_lockstep: bool = True  # lockstep: the sim and the service on one CPU (vfo_rt.io.affinity)
 
     @property
     def vehicle_clock(self) -> bool:
@@ -243,7 +243,7 @@ class GroundStation:
     service always knows us, and bounded request/answer exchanges."""
 
     def __init__(self, url: str, children: Children) -> None:
-        from vfo_rt.mission_client import connect
+        from vfo_rt.cli.mission_client import connect
 
         self.conn = connect(url, source_system=255, source_component=190)
         self.children = children
@@ -384,7 +384,7 @@ def drive(gcs: GroundStation, m: Mission, cfg: DemoConfig, log: RunLog,
     gcs.set_param("VFO_PROFILE", 0.0 if profile == "paper" else 1.0, mav.MAV_PARAM_TYPE_INT8)
     say(f"VFO_PROFILE = {profile}")
 
-    from vfo_rt.mission_client import MissionTransferError, upload
+    from vfo_rt.cli.mission_client import MissionTransferError, upload
 
     try:
         upload(gcs.conn, m.items, target_system=SVC[0], target_component=SVC[1],
@@ -495,8 +495,8 @@ def report(m: Mission, log: RunLog, trace: dict[str, list], say: Callable[[str],
 
 def write_plots(m: Mission, trace: dict[str, list], out_dir: Path,
                 say: Callable[[str], None]) -> list[Path]:
-    from vfo_rt import plots
-    from vfo_rt.controller import LIMIT_NAMES
+    from vfo_rt.cli import plots
+    from vfo_rt.core.controller import LIMIT_NAMES
 
     files = [out_dir / "path.png", out_dir / "errors.png", out_dir / "inputs.png"]
     try:
@@ -555,7 +555,7 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
         children.stop()  # also flushes the service's control log, read below
     say(f"processes stopped ({time.monotonic() - t0:.1f} s in all)")
 
-    from vfo_rt.plots import load_control_log, relative_time
+    from vfo_rt.cli.plots import load_control_log, relative_time
 
     try:
         trace = relative_time(load_control_log(out / "control.jsonl"))

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.geo import latlon_to_ned, valid_origin
-from vfo_rt.mission import GLOBAL_FRAMES, LOCAL_FRAMES, MissionItem
-from vfo_rt.planner import Plan, VfoInputError, Waypoint, plan
+from vfo_rt.core.geo import latlon_to_ned, valid_origin
+from vfo_rt.core.planner import Plan, VfoInputError, Waypoint, plan
+from vfo_rt.mission.items import GLOBAL_FRAMES, LOCAL_FRAMES, MissionItem
 
 CMD_WAYPOINT = mav.MAV_CMD_NAV_WAYPOINT
 CMD_REVERSE = mav.MAV_CMD_DO_SET_REVERSE

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-log = logging.getLogger("vfo_rt.tlog")
+log = logging.getLogger("vfo_rt.io.tlog")
 
 _STAMP = struct.Struct(">Q")
 BUFFER_BYTES = 1 << 16

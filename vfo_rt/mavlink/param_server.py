@@ -21,8 +21,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.params import ParamStore
-from vfo_rt.protocol_types import Outgoing, Peer, field_str, is_for_us, source_of, statustext
+from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink.types import Outgoing, Peer, field_str, is_for_us, source_of, statustext
 
 # MAVFTP (mavlink.io "File Transfer Protocol"): payload header is
 # seq u16, session u8, opcode u8, size u8, req_opcode u8, burst_complete u8, padding u8,

@@ -6,7 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-from vfo_rt.controller import PROFILES
+from vfo_rt.core.controller import PROFILES
 
 
 def _speedup(text: str) -> float:
@@ -20,7 +20,7 @@ def _speedup(text: str) -> float:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from vfo_rt.demo import DemoConfig, run_demo
+    from vfo_rt.cli.demo import DemoConfig, run_demo
 
     if not 10.0 <= args.rate_hz <= 500.0:
         print("vfo-rt demo: --rate-hz must be in 10..500")

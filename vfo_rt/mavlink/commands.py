@@ -13,7 +13,7 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.protocol_types import Outgoing, Peer, is_for_us, source_of, statustext
+from vfo_rt.mavlink.types import Outgoing, Peer, is_for_us, source_of, statustext
 
 ARM_FORCE_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces (dis)arming
 

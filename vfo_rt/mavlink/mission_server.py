@@ -27,8 +27,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mission import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
-from vfo_rt.protocol_types import Outgoing, Peer, is_for_us, source_of, statustext
+from vfo_rt.mavlink.types import Outgoing, Peer, is_for_us, source_of, statustext
+from vfo_rt.mission.items import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
 
 log = logging.getLogger(__name__)
 

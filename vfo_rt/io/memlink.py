@@ -9,7 +9,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.links import Link
+from vfo_rt.io.links import Link
 
 
 class MemoryLink(Link):

@@ -13,7 +13,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.geo import ned_to_latlon
+from vfo_rt.core.geo import ned_to_latlon
 
 MODE_AUTO = 10
 # What SYS_STATUS reports: the pose source as "GPS" and the heading as "gyro", so ground

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from vfo_rt.signing import KEY_LEN, key_from_passphrase, write_key
+from vfo_rt.mavlink.signing import KEY_LEN, key_from_passphrase, write_key
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:

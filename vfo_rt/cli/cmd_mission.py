@@ -10,8 +10,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from vfo_rt import mission_client
-from vfo_rt.mission_files import (
+from vfo_rt.cli import mission_client
+from vfo_rt.mission.files import (
     MissionFileError,
     format_wpl,
     read_mission_file,

@@ -18,12 +18,12 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
-from vfo_rt.clock import Deadlines
+from vfo_rt.io.clock import Deadlines
 
 if TYPE_CHECKING:
-    from vfo_rt.service import Service
+    from vfo_rt.service.service import Service
 
-log = logging.getLogger("vfo_rt.loop")
+log = logging.getLogger("vfo_rt.service.loop")
 
 SPIN_MARGIN_S = 0.00015  # the last stretch before a deadline is spun, not slept (precision)
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work

@@ -6,10 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from vfo_rt.cli_core import add_method_options, load_route
-from vfo_rt.mission_files import MissionFileError
-from vfo_rt.planner import Plan, VfoInputError
-from vfo_rt.route import RouteError
+from vfo_rt.cli.cmd_plan import add_method_options, load_route
+from vfo_rt.core.planner import Plan, VfoInputError
+from vfo_rt.mission.files import MissionFileError
+from vfo_rt.mission.route import RouteError
 
 _CONTROL_SUFFIXES = (".jsonl", ".json", ".csv", ".ndjson")
 
@@ -27,7 +27,7 @@ def is_tlog(path: Path) -> bool:
 
 
 def load_trace(path: Path) -> dict[str, list]:
-    from vfo_rt import plots
+    from vfo_rt.cli import plots
 
     if is_tlog(path):
         return plots.trace_from_tlog(path)
@@ -42,8 +42,8 @@ def _plan(args: argparse.Namespace) -> Plan | None:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from vfo_rt import plots
-    from vfo_rt.controller import LIMIT_NAMES
+    from vfo_rt.cli import plots
+    from vfo_rt.core.controller import LIMIT_NAMES
 
     log = Path(args.log)
     try:

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from vfo_rt.planner import Plan
+from vfo_rt.core.planner import Plan
 
 Trace = dict[str, list[Any]]
 LOG_KEYS = ("t", "theta", "x", "y", "segment", "theta_a", "e_norm", "u1", "u2", "limit")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mission import MissionItem
+from vfo_rt.mission.items import MissionItem
 
 WPL_HEADER = "QGC WPL 110"
 _WPL_FIELDS = 12

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 if TYPE_CHECKING:
-    from vfo_rt.service import Service
+    from vfo_rt.service.service import Service
 
 KEY_LEN = 32
 SIGNING_EPOCH_UNIX = 1420070400  # 2015-01-01, the MAVLink signing time base (10 us units)

@@ -4,23 +4,22 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import sys
 
 # (module, description). Each module defines register(subparsers) that adds its sub-command(s)
 # and sets `func` on the parser: func(args) -> exit status.
 _COMMANDS = (
-    "vfo_rt.cli_core",  # plan, simulate
-    "vfo_rt.cli_run",  # run
-    "vfo_rt.cli_mission",  # mission upload / download / clear
-    "vfo_rt.cli_plot",  # plot
-    "vfo_rt.cli_demo",  # demo
-    "vfo_rt.cli_keygen",  # keygen
+    "vfo_rt.cli.cmd_plan",  # plan, simulate
+    "vfo_rt.cli.cmd_run",  # run
+    "vfo_rt.cli.cmd_mission",  # mission upload / download / clear
+    "vfo_rt.cli.cmd_plot",  # plot
+    "vfo_rt.cli.cmd_demo",  # demo
+    "vfo_rt.cli.cmd_keygen",  # keygen
 )
 
 
 def _version() -> str:
     from vfo_rt import __version__
-    from vfo_rt.controller import IMPLEMENTATION, IMPLEMENTATION_NOTE
+    from vfo_rt.core.controller import IMPLEMENTATION, IMPLEMENTATION_NOTE
 
     return f"vfo-rt {__version__} (controller: {IMPLEMENTATION}; {IMPLEMENTATION_NOTE})"
 
@@ -53,6 +52,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())
