@@ -18,6 +18,7 @@ from vfo_rt.io.memlink import encoder
 from vfo_rt.mavlink.signing import (
     SigningKeyError,
     key_from_passphrase,
+    link_signings,
     make_signing,
     parse_key,
     read_key,
@@ -41,10 +42,9 @@ def param_set(enc: mav.MAVLink, value: float) -> bytes:
 def rig():
     clock = SimClock(10.0)
     gcs = ByteLink(1, 1)
+    (signing,) = link_signings(KEY.hex().encode(), 1)  # as build_service signs its links
+    gcs.set_signing(signing)
     svc = Service(ServiceConfig(), ByteLink(1, 191), [gcs], clock=clock, wall=clock)
-    from vfo_rt.mavlink.signing import enable_signing
-
-    enable_signing(svc, KEY.hex().encode())
     return svc, gcs, clock
 
 
@@ -64,7 +64,7 @@ def test_unsigned_and_badly_signed_writes_are_refused_and_counted():
                               1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(unsigned))])
     assert svc.params.get("WP_SPEED") == pytest.approx(0.4)
     assert not svc.armed
-    assert refused_count(svc) == 3
+    assert refused_count(svc.gcs) == 3
 
 
 def test_signed_writes_work_and_replays_are_refused():
@@ -81,7 +81,7 @@ def test_signed_writes_work_and_replays_are_refused():
     assert svc.params.get("WP_SPEED") == pytest.approx(0.5)
     run(svc, gcs, clock, [first])  # replay of an old, validly signed frame
     assert svc.params.get("WP_SPEED") == pytest.approx(0.5)
-    assert refused_count(svc) == 1
+    assert refused_count(svc.gcs) == 1
 
 
 def test_forged_future_timestamp_cannot_lock_out_the_station():
@@ -104,7 +104,7 @@ def test_telemetry_and_read_requests_flow_unsigned():
     ])
     types = {m.get_type() for m in out}
     assert "HEARTBEAT" in types and "PARAM_VALUE" in types
-    assert refused_count(svc) == 0
+    assert refused_count(svc.gcs) == 0
 
 
 def test_key_files(tmp_path):

@@ -1,4 +1,5 @@
-"""The .tlog writer reads back with pymavlink's log reader; attach_tlog records both directions."""
+"""The .tlog writer reads back with pymavlink's log reader; record_links records both
+directions, as an observer of the links."""
 
 from __future__ import annotations
 
@@ -8,14 +9,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.io.links import open_link
-from vfo_rt.io.tlog import TlogWriter, attach_tlog
+from vfo_rt.io.tlog import TlogWriter, record_links
 
 T0 = 1_700_000_000.25  # an arbitrary Unix time, s
 
@@ -109,7 +109,7 @@ def _poll_until(link, n: int, timeout_s: float = 2.0) -> list:
     return got
 
 
-def test_attach_tlog_records_sent_and_received(tmp_path: Path) -> None:
+def test_record_links_records_sent_and_received(tmp_path: Path) -> None:
     ids = {"source_system": 1, "source_component": 1}
     peer_ids = {"source_system": 255, "source_component": 190}
     gcs = open_link("udpin:127.0.0.1:0", **ids)
@@ -120,10 +120,8 @@ def test_attach_tlog_records_sent_and_received(tmp_path: Path) -> None:
     fw_peer = open_link(f"udpout:127.0.0.1:{vport}", **{"source_system": 1,
                                                         "source_component": 191})
     lonely = open_link("udpin:127.0.0.1:0", **ids)  # no peer ever: its sends are dropped
-    closed = []
-    svc = SimpleNamespace(vehicle=vehicle, gcs=[gcs, lonely], close=lambda: closed.append(True))
     path = tmp_path / "svc.tlog"
-    writer = attach_tlog(svc, path)
+    writer = record_links([vehicle, gcs, lonely], path)
     try:
         # In: a GCS heartbeat and a firmware odometry-ish message.
         gcs_peer.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID,
@@ -136,11 +134,15 @@ def test_attach_tlog_records_sent_and_received(tmp_path: Path) -> None:
         vehicle.mav.send(mav.MAVLink_set_position_target_local_ned_message(
             20, 1, 1, mav.MAV_FRAME_BODY_NED, 0, 0, 0, 0, 0.4, 0, 0, 0, 0, 0, 0, 0.2))
         assert lonely.send(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_INFO, b"lost")) is False
-        svc.close()
+        vehicle.close()
+        gcs.close()
+        assert not writer.closed  # open while one recorded link still is
+        lonely.close()
+        assert writer.closed  # as the service closes its links
     finally:
         for link in (gcs, vehicle, gcs_peer, fw_peer, lonely):
             link.close()
-    assert closed == [True] and writer.closed
+    assert writer.closed
     got = _read_all(path)
     assert [m.get_type() for m in got] == [
         "HEARTBEAT", "ATTITUDE", "STATUSTEXT", "SET_POSITION_TARGET_LOCAL_NED"]

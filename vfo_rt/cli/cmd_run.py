@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from vfo_rt.service.service import Service
@@ -89,20 +89,24 @@ def build_service(args: argparse.Namespace) -> Service:
     cfg = ServiceConfig(sysid=sysid, rate_hz=args.rate_hz, clock=args.clock, state_dir=state_dir,
                         gcs_allow=allow, control_log=args.control_log,
                         phase_lock=not args.no_phase_lock)
+    gcs_urls = args.gcs or ["udpout:127.0.0.1:14550"]
+    signings: list[Any] = []  # one per ground-station link when signing, else none
+    if getattr(args, "signing_key", None):
+        from vfo_rt.mavlink.signing import link_signings
+
+        # Every ground-station link signs and checks; the firmware link does not.
+        signings = link_signings(args.signing_key.read_bytes(), len(gcs_urls))
     vehicle = open_link(args.vehicle, source_system=sysid, source_component=COMPANION_COMPID,
                         baud=args.baud)
     gcs = [open_link(u, source_system=sysid, source_component=1, baud=args.baud)
-           for u in (args.gcs or ["udpout:127.0.0.1:14550"])]
-    svc = Service(cfg, vehicle, gcs)
-    if getattr(args, "signing_key", None):
-        from vfo_rt.mavlink.signing import enable_signing
-
-        enable_signing(svc, args.signing_key.read_bytes())
+           for u in gcs_urls]
+    for link, signing in zip(gcs, signings):
+        link.set_signing(signing)
     if getattr(args, "tlog", None):
-        from vfo_rt.io.tlog import attach_tlog
+        from vfo_rt.io.tlog import record_links
 
-        attach_tlog(svc, args.tlog)
-    return svc
+        record_links([vehicle, *gcs], args.tlog)  # closed when the service closes its links
+    return Service(cfg, vehicle, gcs)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -16,6 +16,10 @@ Every I/O error is counted and turns into "disconnected"/"dropped", never an exc
 loop must keep its rate whatever the vehicle or the ground stations do. poll() and send() take no
 lock and make one syscall per socket when there is nothing to do.
 
+Observers (LinkObserver: a .tlog writer, a test) are told every frame that went out or came in,
+as bytes on the wire with a Unix time stamp, and the link's close(). Signing is a property of
+the link (set_signing): the key and the checks live in vfo_rt.mavlink.signing.
+
 Parsing is pymavlink's robust parser: garbage comes back as BAD_DATA, which we count and drop. Its
 limit: a stray 0xFD/0xFE byte in a byte stream (TCP, serial) is taken as a frame start and the
 bogus frame may swallow the valid frame that follows (UDP is safe: we resync per datagram).
@@ -28,6 +32,7 @@ import os
 import select
 import socket
 import termios
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -35,7 +40,8 @@ from typing import Any
 import serial
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-MAVLink = mavlink.MAVLink
+from vfo_rt.mavlink import signing as _signing
+
 MAVLinkMessage = mavlink.MAVLink_message
 
 RECONNECT_S = 0.5  # retry interval for tcp clients and serial devices
@@ -61,6 +67,27 @@ class LinkStats:
     tx_dropped: int = 0  # messages that reached no destination (down, OS buffer full, no peer)
     reconnects: int = 0  # (re)connections after the first one
     io_errors: int = 0  # OS errors other than "would block"
+
+
+class MAVLink(mavlink.MAVLink):
+    """pymavlink's MAVLink with the signature checked before its time stamp is trusted."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        return _signing.check_signature(self.signing, msgbuf, srcSystem, srcComponent)
+
+
+class LinkObserver:
+    """Told what a link puts on and takes off the wire, and when it closes. Called on the
+    thread that polls and sends (the control loop): keep it short and never raise."""
+
+    def frame_received(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        """A valid frame poll() returns, as received (signature included)."""
+
+    def frame_sent(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        """A frame that went out; frames the link dropped (no peer, peer down) are not told."""
+
+    def link_closed(self, link: Link) -> None:
+        """The link's first close()."""
 
 
 def _new_mav(writer: Any, source_system: int, source_component: int) -> MAVLink:
@@ -136,6 +163,8 @@ class Link:
         self.stats = LinkStats()
         self.on_connect: Callable[[], None] | None = None
         self.last_error: str | None = None
+        self.signing: Any = None  # a MAVLinkSigning from vfo_rt.mavlink.signing.make_signing
+        self._observers: list[LinkObserver] = []
         self._now = 0.0  # time of the last poll(); send() has no clock of its own
         self._closed = False
         self._ever_connected = False
@@ -153,6 +182,18 @@ class Link:
         """Addresses we currently talk to (udpin: live peers, tcpin: clients)."""
         return []
 
+    def add_observer(self, observer: LinkObserver) -> None:
+        self._observers.append(observer)
+
+    def remove_observer(self, observer: LinkObserver) -> None:
+        self._observers.remove(observer)
+
+    def set_signing(self, signing: Any) -> None:
+        """Sign what this link sends and check what it receives with `signing` (a
+        MAVLinkSigning, see vfo_rt.mavlink.signing.make_signing); None switches it off."""
+        self.signing = signing
+        self.mav.signing = signing if signing is not None else mavlink.MAVLinkSigning()
+
     def poll(self, now_s: float, max_bytes: int = RX_CHUNK) -> list[MAVLinkMessage]:
         """Read and parse what has arrived (about max_bytes at most) and drive reconnects.
 
@@ -163,6 +204,12 @@ class Link:
         out: list[MAVLinkMessage] = []
         if not self._closed:
             self._poll(now_s, max_bytes, out)
+            if out and self._observers:
+                t = time.time()
+                for m in out:
+                    buf = m.get_msgbuf()
+                    for obs in self._observers:
+                        obs.frame_received(self, buf, t)
             if self._announce:
                 self._announce = False
                 if self.on_connect is not None:
@@ -183,14 +230,22 @@ class Link:
         if ok:
             self.stats.tx_msgs += 1
             self.stats.tx_bytes += len(data)
+            if self._observers:
+                t = time.time()
+                for obs in self._observers:
+                    obs.frame_sent(self, data, t)
         else:
             self.stats.tx_dropped += 1
         return ok
 
     def close(self) -> None:
+        first = not self._closed
         self._closed = True
         self.connected = False
         self._close_transport()
+        if first:
+            for obs in list(self._observers):
+                obs.link_closed(self)
 
     def __enter__(self) -> Link:
         return self

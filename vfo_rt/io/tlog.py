@@ -4,6 +4,10 @@ Format: per message, the time it was seen as 8 bytes big-endian unsigned microse
 Unix epoch, then the raw MAVLink frame exactly as on the wire (v1 or v2, signature included).
 pymavlink's `mavutil.mavlink_connection("run.tlog")`, mavlogdump.py, MAVExplorer and
 QGroundControl's log replay all read it.
+
+The writer is a LinkObserver: `record_links()` attaches it to links, which tell it every frame
+that went out (frames a link dropped are not logged: the log shows the traffic that went out)
+and every valid frame received.
 """
 
 from __future__ import annotations
@@ -11,8 +15,11 @@ from __future__ import annotations
 import logging
 import struct
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+from vfo_rt.io.links import Link, LinkObserver
 
 log = logging.getLogger("vfo_rt.io.tlog")
 
@@ -21,7 +28,7 @@ BUFFER_BYTES = 1 << 16
 FLUSH_INTERVAL_S = 1.0  # at most this much log is lost if the process is killed
 
 
-class TlogWriter:
+class TlogWriter(LinkObserver):
     """Appends time-stamped frames; buffered, flushed at least every FLUSH_INTERVAL_S.
 
     Never raises from write_frame(): a full disk must not stop the control loop, so the first
@@ -31,6 +38,7 @@ class TlogWriter:
         self.path = Path(path)
         self._f: Any = open(self.path, "ab" if append else "wb", buffering=BUFFER_BYTES)  # noqa: SIM115
         self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
+        self._recorded: set[Link] = set()  # links still open that this writer observes
 
     @property
     def closed(self) -> bool:
@@ -51,6 +59,23 @@ class TlogWriter:
         except (OSError, ValueError) as exc:
             log.warning("tlog %s: %s; logging stopped", self.path, exc)
             self._abandon()
+
+    def record(self, link: Link) -> None:
+        """Log what `link` sends and receives; the log closes once every recorded link has."""
+        self._recorded.add(link)
+        link.add_observer(self)
+
+    def frame_received(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        self.write_frame(frame, t_unix_s)
+
+    def frame_sent(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        self.write_frame(frame, t_unix_s)
+
+    def link_closed(self, link: Link) -> None:
+        self._recorded.discard(link)
+        link.remove_observer(self)
+        if not self._recorded:
+            self.close()
 
     def flush(self) -> None:
         if self._f is not None:
@@ -82,50 +107,11 @@ class TlogWriter:
         self.close()
 
 
-def hook_link(link: Any, writer: TlogWriter) -> None:
-    """Log every frame `link` writes and every message its poll() returns.
-
-    Outgoing: everything a Link sends - send(msg), link.mav.send(...), raw send_bytes() - ends
-    in send_bytes(), so that one method is wrapped; frames the link dropped (no peer yet, peer
-    down) are not logged, the log shows the traffic that went out. Incoming: each parsed
-    message keeps its raw frame in get_msgbuf()."""
-    send_bytes = link.send_bytes
-    poll = link.poll
-
-    def logged_send_bytes(data: bytes) -> bool:
-        ok = send_bytes(data)
-        if ok:
-            writer.write_frame(data)
-        return ok
-
-    def logged_poll(now_s: float, *args: Any, **kwargs: Any) -> list[Any]:
-        msgs = poll(now_s, *args, **kwargs)
-        if msgs:
-            t = time.time()
-            for m in msgs:
-                buf = m.get_msgbuf()
-                if buf:
-                    writer.write_frame(buf, t)
-        return msgs
-
-    link.send_bytes = logged_send_bytes
-    link.poll = logged_poll
-
-
-def attach_tlog(svc: Any, path: str | Path) -> TlogWriter:
-    """Record a running Service's vehicle link and all its ground-station links into one .tlog.
-    The log is closed after the service closes its links."""
+def record_links(links: Iterable[Link], path: str | Path) -> TlogWriter:
+    """Record the frames `links` send and receive into one .tlog; it is closed when the last
+    of them closes (the service closes its links when it stops)."""
     writer = TlogWriter(path)
-    for link in (svc.vehicle, *svc.gcs):
-        hook_link(link, writer)
-    close = svc.close
-
-    def close_then_log() -> None:
-        try:
-            close()
-        finally:
-            writer.close()
-
-    svc.close = close_then_log
+    for link in links:
+        writer.record(link)
     log.info("recording %s", writer.path)
     return writer

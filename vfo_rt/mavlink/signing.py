@@ -9,6 +9,8 @@ replays are refused by pymavlink's per-stream time stamp check. Refusals are cou
 Key files hold the 32-byte secret, raw or as 64 hex digits. `vfo-rt keygen` writes one; with
 `--passphrase` the key is SHA-256 of the passphrase, which is how MAVProxy's `signing setup`
 derives its key, so both ends can share a passphrase instead of a file.
+
+Sans IO: the links (vfo_rt.io.links, `Link.set_signing`) apply what is made here.
 """
 
 from __future__ import annotations
@@ -16,13 +18,11 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
-
-if TYPE_CHECKING:
-    from vfo_rt.service.service import Service
 
 KEY_LEN = 32
 SIGNING_EPOCH_UNIX = 1420070400  # 2015-01-01, the MAVLink signing time base (10 us units)
@@ -87,11 +87,11 @@ def _allow_unsigned(_mav: Any, msg_id: int) -> bool:
     return msg_id in UNSIGNED_OK
 
 
-def _check_signature_first(self: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+def check_signature(signing: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
     """pymavlink's check, reordered: verify the signature BEFORE the time stamp is recorded.
     pymavlink records a stream's time stamp first, so one forged frame with a far-future time
-    stamp would make the genuine sender's next frames look like replays."""
-    signing = self.signing
+    stamp would make the genuine sender's next frames look like replays. The links' parsers
+    call this in place of MAVLink.check_signature."""
     digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
     if digest != bytes(msgbuf[-6:]):
         return False
@@ -121,24 +121,18 @@ def make_signing(key: bytes, link_id: int) -> Any:
     return s
 
 
-def enable_signing(svc: Service, key: bytes) -> None:
-    """Sign and check every ground-station link of `svc` (not the firmware link). `key` is
-    the key file's content: 32 raw bytes or 64 hex digits."""
+def link_signings(key: bytes, n_links: int) -> list[Any]:
+    """One signing state per ground-station link (link ids 1..n), from a key file's content
+    (32 raw bytes or 64 hex digits); the firmware link is not signed."""
     key = parse_key(key)
-    # Process-wide: every parser, including those a tcpin link makes per client, checks the
-    # signature before it trusts the frame's time stamp.
-    mav.MAVLink.check_signature = _check_signature_first
-    for i, link in enumerate(svc.gcs):
-        s = make_signing(key, i + 1)
-        link.mav.signing = s  # tcpin client parsers share the link's signing state
-        link.signing = s
+    return [make_signing(key, i + 1) for i in range(n_links)]
 
 
-def refused_count(svc: Service) -> int:
-    """Messages refused for a missing or bad signature, over all ground-station links."""
+def refused_count(links: Iterable[Any]) -> int:
+    """Messages refused for a missing or bad signature, over `links` (their `.signing`)."""
     n = 0
-    for link in svc.gcs:
+    for link in links:
         s = getattr(link, "signing", None)
         if s is not None:
-            n += s.reject_count
+            n += int(s.reject_count)
     return n
