@@ -6,10 +6,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.paper import paper_plan, start_pose, tables
-from vfo_rt.core.controller import LIMIT_NONE, ControllerConfig, Limits, VfoController
+from vfo_rt.core.controller import LIMIT_NONE
 from vfo_rt.core.planner import Waypoint, plan
 from vfo_rt.core.simulation import simulate
 from vfo_rt.core.unicycle import step_exact, wrap_pi
+from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
 
 
 def run(sim, **cfg):

@@ -1,8 +1,8 @@
 """The mypyc-compiled controller is the Python controller: same commands, same status, and it
 is used only when built from the current source.
 
-The Python source is loaded a second time under another module name (which skips the switch
-to the compiled classes), and both are fed the same poses. Without a compiled build these
+vfo_rt.core.vfo exports the chosen copy; controller.py itself is always the Python one, and
+both are fed the same poses. Without a compiled build these
 tests skip, unless VFO_RT_REQUIRE_NATIVE is set (CI sets it: the build must not silently fall
 back to Python there).
 """
@@ -16,13 +16,14 @@ import os
 import subprocess
 import sys
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import vfo_rt.core.controller as ctl_mod
+import vfo_rt.core.vfo as ctl_mod
 from tests.paper import paper_plan, start_pose
 from vfo_rt.core import native
 from vfo_rt.core.planner import Waypoint, plan
@@ -153,7 +154,7 @@ def _digest(text: str) -> str:
 
 # -- choosing the implementation (runs with or without a compiled build) -------------------
 class _FakeCompiled:
-    """Stands in for the compiled module so adopt() can be tested without a build."""
+    """Stands in for the compiled module so choose() can be tested without a build."""
 
     __file__ = "/x/_controller_native" + importlib.machinery.EXTENSION_SUFFIXES[0]
 
@@ -163,62 +164,67 @@ class _FakeCompiled:
             setattr(self, n, f"compiled {n}")
 
 
-def _adopt_with(monkeypatch, tmp_path, module, source_text: str):
+def _python_module(tmp_path, source_text: str) -> SimpleNamespace:
+    """Stands in for controller.py: its file holds `source_text`."""
     src = tmp_path / "controller.py"
     src.write_text(source_text)
+    return SimpleNamespace(__file__=str(src), **{n: f"python {n}" for n in NAMES})
+
+
+def _choose_with(monkeypatch, tmp_path, module, source_text: str):
     monkeypatch.setattr(native.importlib, "import_module", lambda name: module)
-    ns = {"__file__": str(src), **{n: f"python {n}" for n in NAMES}}
-    return native.adopt(ns, NAMES), ns
+    mod, impl, why = native.choose(_python_module(tmp_path, source_text))
+    return (impl, why), vars(mod)  # the names the chosen module exports
 
 
-def test_adopt_uses_a_current_build(monkeypatch, tmp_path):
+def test_choose_uses_a_current_build(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
     text = "x = 1\n"
     digest = _digest(text)
-    (impl, _), ns = _adopt_with(monkeypatch, tmp_path, _FakeCompiled(digest), text)
+    (impl, _), ns = _choose_with(monkeypatch, tmp_path, _FakeCompiled(digest), text)
     assert impl == native.IMPL_NATIVE
     assert all(ns[n] == f"compiled {n}" for n in NAMES)
 
 
-def test_adopt_refuses_a_stale_build_and_warns(monkeypatch, tmp_path):
+def test_choose_refuses_a_stale_build_and_warns(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
     stale = _FakeCompiled(_digest("x = 1\n"))
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        (impl, why), ns = _adopt_with(monkeypatch, tmp_path, stale, "x = 2\n")
+        (impl, why), ns = _choose_with(monkeypatch, tmp_path, stale, "x = 2\n")
     assert impl == native.IMPL_PYTHON and "rebuild" in why
     assert any("rebuild" in str(x.message) for x in w)
     assert all(ns[n] == f"python {n}" for n in NAMES)
 
 
-def test_adopt_ignores_the_uncompiled_copy(monkeypatch, tmp_path):
+def test_choose_ignores_the_uncompiled_copy(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
     text = "x = 1\n"
     copy = _FakeCompiled(_digest(text))
     copy.__file__ = "/x/_controller_native.py"
-    (impl, _), ns = _adopt_with(monkeypatch, tmp_path, copy, text)
+    (impl, _), ns = _choose_with(monkeypatch, tmp_path, copy, text)
     assert impl == native.IMPL_PYTHON
     assert ns["VfoController"] == "python VfoController"
 
 
-def test_adopt_without_a_build(monkeypatch, tmp_path):
+def test_choose_without_a_build(monkeypatch, tmp_path):
     monkeypatch.delenv(native.PURE_ENV, raising=False)
 
     def missing(name):
         raise ImportError(name)
 
-    src = tmp_path / "controller.py"
-    src.write_text("x = 1\n")
+    python = _python_module(tmp_path, "x = 1\n")
     monkeypatch.setattr(native.importlib, "import_module", missing)
-    impl, why = native.adopt({"__file__": str(src)}, NAMES)
+    mod, impl, why = native.choose(python)
     assert impl == native.IMPL_PYTHON and "not compiled" in why
+    assert mod is python
 
 
 def test_pure_python_env_switches_the_compiled_controller_off():
     env = dict(os.environ, VFO_RT_PURE_PYTHON="1")
     out = subprocess.run(
         [sys.executable, "-c",
-         "import vfo_rt.core.controller as c; print(c.IMPLEMENTATION, c.VfoController.__module__)"],
+         "import vfo_rt.core.vfo as c; print(c.IMPLEMENTATION, c.VfoController.__module__)"],
         env=env, capture_output=True, text=True, timeout=60, check=True,
     ).stdout.split()
     assert out == ["python", "vfo_rt.core.controller"]

@@ -70,7 +70,7 @@ def test_bad_input_is_refused_naming_item_and_rule(kwargs, item, rule):
 
 
 def test_k1_is_checked_by_the_controller_config():
-    from vfo_rt.core.controller import ControllerConfig
+    from vfo_rt.core.vfo import ControllerConfig
 
     with pytest.raises(VfoInputError, match="k1 must be > 0"):
         ControllerConfig(k1=0.0)

@@ -13,8 +13,9 @@ from paper import paper_plan, start_pose
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.cli import main, plots
-from vfo_rt.core.controller import LIMIT_NAMES, ControllerConfig, Limits
+from vfo_rt.core.controller import LIMIT_NAMES
 from vfo_rt.core.simulation import TRACE_KEYS, simulate
+from vfo_rt.core.vfo import ControllerConfig, Limits
 from vfo_rt.io.tlog import TlogWriter
 
 needs_mpl = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None,

@@ -32,17 +32,17 @@ from tools.bench_common import (
     sima_plan,
 )
 from tools.pure_pursuit import PurePursuit
-from vfo_rt.core.controller import (
+from vfo_rt.core.native import load_python_controller
+from vfo_rt.core.planner import Waypoint, plan
+from vfo_rt.core.simulation import simulate
+from vfo_rt.core.unicycle import step_exact, wrap_pi
+from vfo_rt.core.vfo import (
     IMPLEMENTATION,
     IMPLEMENTATION_NOTE,
     ControllerConfig,
     Limits,
     VfoController,
 )
-from vfo_rt.core.native import load_python_controller
-from vfo_rt.core.planner import Waypoint, plan
-from vfo_rt.core.simulation import simulate
-from vfo_rt.core.unicycle import step_exact, wrap_pi
 
 Pose = tuple[float, float, float, float]  # t, theta (wrapped), x, y
 

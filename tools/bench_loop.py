@@ -373,7 +373,7 @@ def hot_path(repeats: int = 7, n: int = 2000) -> dict[str, float]:
 
     from tools.bench_common import sima_plan
     from tools.bench_control import sima_poses
-    from vfo_rt.core.controller import ControllerConfig, Limits, VfoController
+    from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
     from vfo_rt.mavlink.firmware_side import FirmwareSide
 
     enc = mav.MAVLink(None, 1, 1)

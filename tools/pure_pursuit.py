@@ -2,7 +2,7 @@
 
 Written in the same style as the VFO controller and doing the same per-step output work (a
 Status record updated in place, the same common-factor limit scaling), so the ratio compares
-the laws. Standalone (only vfo_rt.core.controller imports) so the benchmark can also compile a copy
+the laws. Standalone (only vfo_rt.core imports) so the benchmark can also compile a copy
 with mypyc for a like-for-like what-if.
 """
 
@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 from math import atan2, hypot, isfinite, sin, sqrt
 
-from vfo_rt.core.controller import LIMIT_NONE, Limits, scale_to_limits
+from vfo_rt.core.controller import LIMIT_NONE
+from vfo_rt.core.vfo import Limits, scale_to_limits
 
 
 class PursuitStatus:

@@ -19,7 +19,7 @@ _COMMANDS = (
 
 def _version() -> str:
     from vfo_rt import __version__
-    from vfo_rt.core.controller import IMPLEMENTATION, IMPLEMENTATION_NOTE
+    from vfo_rt.core.vfo import IMPLEMENTATION, IMPLEMENTATION_NOTE
 
     return f"vfo-rt {__version__} (controller: {IMPLEMENTATION}; {IMPLEMENTATION_NOTE})"
 

@@ -8,9 +8,10 @@ import math
 import sys
 from pathlib import Path
 
-from vfo_rt.core.controller import LIMIT_NAMES, PROFILES, ControllerConfig, Limits
+from vfo_rt.core.controller import LIMIT_NAMES, PROFILES
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.simulation import simulate
+from vfo_rt.core.vfo import ControllerConfig, Limits
 from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
 

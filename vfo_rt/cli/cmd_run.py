@@ -121,7 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"vfo-rt run: {exc}", file=sys.stderr)
         return 2
-    from vfo_rt.core.controller import IMPLEMENTATION
+    from vfo_rt.core.vfo import IMPLEMENTATION
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

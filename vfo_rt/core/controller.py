@@ -7,6 +7,9 @@ Conventions: pose (theta_rad, x_m, y_m) with theta as measured, wrapped to (-pi,
 controller unwraps it internally so that theta and the auxiliary orientation theta_a evolve
 continuously, exactly as the continuous-time law does; the final orientation error is taken
 on the nearest branch, so the vehicle never makes a full turn in place at the end.
+
+Import the controller from `vfo_rt.core.vfo`: it picks the mypyc-compiled copy of this file
+when that is current, else this one.
 """
 
 from __future__ import annotations
@@ -381,12 +384,3 @@ def scale_to_limits(u1: float, u2: float, wmax: float, vmax: float, half_track: 
         return u1 / scale, u2 / scale, which
     return u1, u2, which
 
-
-# The same source compiled with mypyc (see vfo_rt/native.py) replaces the classes above when it
-# is built and current; the compiled copy itself is a different module and skips this.
-IMPLEMENTATION, IMPLEMENTATION_NOTE = "python", "loaded under another module name"
-if __name__ == "vfo_rt.core.controller":
-    from vfo_rt.core.native import adopt
-
-    IMPLEMENTATION, IMPLEMENTATION_NOTE = adopt(
-        globals(), ("Limits", "ControllerConfig", "Status", "VfoController", "scale_to_limits"))

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from vfo_rt.core.controller import ControllerConfig, VfoController
 from vfo_rt.core.planner import Plan
 from vfo_rt.core.unicycle import step_exact, wrap_pi
+from vfo_rt.core.vfo import ControllerConfig, VfoController
 
 
 @dataclass

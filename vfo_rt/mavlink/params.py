@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-REAL32 = mav.MAV_PARAM_TYPE_REAL32
-INT32 = mav.MAV_PARAM_TYPE_INT32
-INT8 = mav.MAV_PARAM_TYPE_INT8
+REAL32: int = mav.MAV_PARAM_TYPE_REAL32
+INT32: int = mav.MAV_PARAM_TYPE_INT32
+INT8: int = mav.MAV_PARAM_TYPE_INT8
 _INT_LIMITS = {INT8: (-(2**7), 2**7 - 1), INT32: (-(2**31), 2**31 - 1)}
 PARAM_ID_LEN = 16  # PARAM_VALUE.param_id is char[16]
 
@@ -39,7 +39,8 @@ class ParamDef:
         return self.mav_type != REAL32
 
 
-def _p(name, mav_type, default, lo, hi, units, description, restart=False) -> ParamDef:
+def _p(name: str, mav_type: int, default: Value, lo: Value, hi: Value, units: str,
+       description: str, restart: bool = False) -> ParamDef:
     return ParamDef(name, mav_type, default, lo, hi, units, description, restart)
 
 
@@ -92,7 +93,7 @@ Listener = Callable[[str, Value], None]
 def _f32(x: float) -> float:
     """Round to float32, as values travel in PARAM_SET/PARAM_VALUE (inf if beyond range)."""
     try:
-        return struct.unpack("<f", struct.pack("<f", x))[0]
+        return float(struct.unpack("<f", struct.pack("<f", x))[0])
     except OverflowError:
         return math.copysign(math.inf, x)
 

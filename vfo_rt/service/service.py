@@ -25,8 +25,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.core.controller import ControllerConfig, Limits, VfoController
 from vfo_rt.core.geo import valid_origin
+from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
 from vfo_rt.io.clock import Clock, Deadlines, LoopStats, WallClock
 from vfo_rt.io.links import Link
 from vfo_rt.io.state_store import BackgroundSaver, StateStore
