@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt.mavlink.telemetry import command_ack
 from vfo_rt.mavlink.types import Outgoing, Peer, is_for_us, source_of, statustext
 
 ARM_FORCE_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces (dis)arming
@@ -62,13 +63,14 @@ class CommandServer:
         cmd = int(msg.command)
         fn = self._commands.get(cmd)
         if fn is None:
-            result, reason, extra = mav.MAV_RESULT_UNSUPPORTED, f"command {cmd} unsupported", []
+            extra: list[Outgoing] = []
+            result, reason = mav.MAV_RESULT_UNSUPPORTED, f"command {cmd} unsupported"
         else:
             try:
                 result, reason, extra = fn(msg, peer)
             except (ValueError, OverflowError):  # NaN/inf/out-of-range params
                 result, reason, extra = mav.MAV_RESULT_DENIED, f"command {cmd}: bad parameter", []
-        out = [Outgoing(mav.MAVLink_command_ack_message(cmd, result, 0, 0, peer[0], peer[1]), peer)]
+        out = [Outgoing(command_ack(cmd, result, peer[0], peer[1]), peer)]
         if result != mav.MAV_RESULT_ACCEPTED:
             self.refused += 1
             if reason:
@@ -115,10 +117,6 @@ class CommandServer:
 
     def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
-        return r, "" if r == mav.MAV_RESULT_ACCEPTED else "home position not known", replies
-
-    def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
-        r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
         return r, "" if r == mav.MAV_RESULT_ACCEPTED else "no home position yet", replies
 
     def _set_interval(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
@@ -135,8 +133,7 @@ class CommandServer:
             r, why = mav.MAV_RESULT_DENIED, "set mode: only custom (Rover) modes"
         else:
             r, why = self.control.set_mode(int(msg.custom_mode))
-        out = [Outgoing(mav.MAVLink_command_ack_message(
-            mav.MAVLINK_MSG_ID_SET_MODE, r, 0, 0, peer[0], peer[1]), peer)]
+        out = [Outgoing(command_ack(mav.MAVLINK_MSG_ID_SET_MODE, r, peer[0], peer[1]), peer)]
         if r != mav.MAV_RESULT_ACCEPTED and why:
             out += statustext(mav.MAV_SEVERITY_WARNING, why, peer)
         return out
