@@ -21,8 +21,9 @@ from firmware_sim.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
 from firmware_sim.runner import ClockConfig, Runner
 from firmware_sim.sensor import OdometrySensor, SensorParams
 from firmware_sim.telemetry import MODE_NAMES, Home
-from firmware_sim.transport import MavIO, SerialLink, TcpServer, Transport, UdpLink, parse_hostport
+from firmware_sim.transport import MavIO, open_serial, open_tcp_server, open_udp, parse_hostport
 from firmware_sim.vehicle import Vehicle, VehicleConfig
+from vfo_rt.io.links import Link
 
 DEFAULT_TCP = "127.0.0.1:5760"  # where ArduPilot SITL listens
 _HOME = Home()
@@ -71,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_hostport,
         action="append",
         metavar="HOST:PORT",
-        help="listen on UDP, reply to the last sender (repeatable)",
+        help="listen on UDP, reply to every sender heard from in the last 10 s (repeatable)",
     )
     io.add_argument(
         "--udpout",
@@ -215,28 +216,24 @@ def _make_vehicle(a: argparse.Namespace) -> Vehicle:
     return Vehicle(cfg, plant, sensor)
 
 
-def _open_links(a: argparse.Namespace, stack: ExitStack) -> list[Transport]:
-    links: list[Transport] = []
+def _open_links(a: argparse.Namespace, stack: ExitStack) -> list[tuple[Link, str]]:
+    """Every link the options ask for, with its label; each is closed when `stack` is."""
+    opened: list[tuple[Link, str]] = []
+    ids = (a.sysid, a.compid)
     tcp = a.tcp or ([] if (a.udp or a.udpout or a.serial) else [parse_hostport(DEFAULT_TCP)])
-    specs = [(TcpServer, hp) for hp in tcp] + [(UdpLink, hp) for hp in a.udp or ()]
-    for cls, (host, port) in specs:
-        links.append(stack.enter_context(_closing(cls(host, port))))
+    for host, port in tcp:
+        opened.append(open_tcp_server(host, port, *ids))
+        stack.callback(opened[-1][0].close)
+    for host, port in a.udp or ():
+        opened.append(open_udp(host, port, *ids))
+        stack.callback(opened[-1][0].close)
     for host, port in a.udpout or ():
-        links.append(stack.enter_context(_closing(UdpLink(host, port, listen=False))))
+        opened.append(open_udp(host, port, *ids, listen=False))
+        stack.callback(opened[-1][0].close)
     if a.serial:
-        links.append(stack.enter_context(_closing(SerialLink(a.serial, a.baud))))
-    return links
-
-
-class _closing:
-    def __init__(self, t: Transport) -> None:
-        self.t = t
-
-    def __enter__(self) -> Transport:
-        return self.t
-
-    def __exit__(self, *exc: object) -> None:
-        self.t.close()
+        opened.append(open_serial(a.serial, a.baud, *ids))
+        stack.callback(opened[-1][0].close)
+    return opened
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -261,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             runner = Runner(
                 vehicle,
-                MavIO(links, a.sysid, a.compid),
+                MavIO(link for link, _label in links),
                 clock,
                 log,
                 None if a.quiet else sys.stderr,
@@ -271,9 +268,9 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: runner.stop())
-        for link in links:
-            verb = "talking to" if link.label.startswith("udpout:") else "listening on"
-            print(f"vfo-sim: {verb} {link.label}", flush=True)
+        for _link, label in links:
+            verb = "talking to" if label.startswith("udpout:") else "listening on"
+            print(f"vfo-sim: {verb} {label}", flush=True)
         return runner.run()
 
 

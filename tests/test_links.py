@@ -6,11 +6,12 @@ import os
 import socket
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from vfo_rt.io.links import RECONNECT_S, Link, SerialLink, open_link
+from vfo_rt.io.links import RECONNECT_S, Link, LinkObserver, SerialLink, open_link
 
 GCS = {"source_system": 255, "source_component": 190}
 VFO = {"source_system": 1, "source_component": 191}
@@ -382,3 +383,54 @@ def test_partial_write_keeps_the_tail_and_drops_whole_frames() -> None:
     room[0] = 1000
     assert st.put(f3) and not st.pending
     assert modes(mavlink.MAVLink(None).parse_buffer(bytes(wire))) == [1, 3]
+
+
+# --- observers and per-peer sends (the simulator's needs) ------------------------------------------
+class Recorder(LinkObserver):
+    def __init__(self) -> None:
+        self.events: list[tuple[str, Any]] = []
+
+    def frame_received(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        self.events.append(("in", bytes(frame)))
+
+    def frame_sent(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
+        self.events.append(("out", bytes(frame)))
+
+    def link_closed(self, link: Link) -> None:
+        self.events.append(("closed", None))
+
+    def peer_joined(self, link: Link, peer: Any) -> None:
+        self.events.append(("joined", peer))
+
+
+@pytest.mark.parametrize("scheme", ["tcp", "udp"])
+def test_peer_joined_and_send_to_one_peer(opened, scheme: str) -> None:
+    server = opened(f"{scheme}in:127.0.0.1:0")
+    rec = Recorder()
+    server.add_observer(rec)
+    port = server.local_address[1]
+    client_url = f"{'tcp' if scheme == 'tcp' else 'udpout'}:127.0.0.1:{port}"
+    clients = [opened(client_url, GCS) for _ in range(2)]
+    if scheme == "udp":  # a udpin peer exists once it has been heard from
+        for c in clients:
+            assert c.send(heartbeat(c.mav, 7))
+    pump([server, *clients], lambda: len(server.peers) == 2)
+    joined = [p for kind, p in rec.events if kind == "joined"]
+    assert len(joined) == 2 and sorted(joined) == sorted(server.peers)
+    received = [f for kind, f in rec.events if kind == "in"]
+    assert len(received) == (2 if scheme == "udp" else 0)
+    assert all(f[0] == 0xFD for f in received)
+
+    assert server.send(heartbeat(server.mav, 60), to=joined[0])  # that peer alone
+    assert server.send(heartbeat(server.mav, 61))  # every peer
+    got = [modes(collect(c, 2, timeout_s=0.5)) for c in clients]
+    assert sorted(got) == [[60, 61], [61]]
+    if scheme == "udp":  # and it was the right one
+        ports = [c.local_address[1] for c in clients]
+        assert got[ports.index(joined[0][1])] == [60, 61]
+    sent = [f for kind, f in rec.events if kind == "out"]
+    assert len(sent) == 2 and all(f[0] == 0xFD for f in sent)
+    assert not server.send(heartbeat(server.mav, 62), to=("127.0.0.1", 9))  # not a peer
+    server.close()
+    server.close()
+    assert [k for k, _ in rec.events].count("closed") == 1  # told once

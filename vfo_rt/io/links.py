@@ -89,6 +89,10 @@ class LinkObserver:
     def link_closed(self, link: Link) -> None:
         """The link's first close()."""
 
+    def peer_joined(self, link: Link, peer: Any) -> None:
+        """A server link (tcpin, udpin) has a new peer: a client connected, or a datagram
+        came from an address not heard from lately. `peer` is one of link.peers."""
+
 
 def _new_mav(writer: Any, source_system: int, source_component: int) -> MAVLink:
     mav = MAVLink(writer, source_system, source_component)
@@ -112,7 +116,7 @@ class _MavWriter:
         self.link = link
 
     def write(self, buf: bytes) -> None:
-        self.link._last_tx_ok = self.link.send_bytes(buf)
+        self.link._last_tx_ok = self.link.send_bytes(buf, self.link._to)
 
 
 class _Stream:
@@ -164,11 +168,13 @@ class Link:
         self.on_connect: Callable[[], None] | None = None
         self.last_error: str | None = None
         self.signing: Any = None  # a MAVLinkSigning from vfo_rt.mavlink.signing.make_signing
+        self.local_address: Any = None  # the bound address (tcpin, udpin, udpout)
         self._observers: list[LinkObserver] = []
         self._now = 0.0  # time of the last poll(); send() has no clock of its own
         self._closed = False
         self._ever_connected = False
         self._last_tx_ok = False
+        self._to: Any = None  # the one peer the frame being sent goes to (None: all)
         self._announce = False
         self._rxview = memoryview(bytearray(RX_CHUNK))  # reused by every read: no per-poll alloc
 
@@ -216,17 +222,23 @@ class Link:
                     self.on_connect()
         return out
 
-    def send(self, msg: MAVLinkMessage) -> bool:
-        """Pack (advances mav.seq, signs if signing is set up) and write; False when dropped."""
+    def send(self, msg: MAVLinkMessage, to: Any = None) -> bool:
+        """Pack (advances mav.seq, signs if signing is set up) and write; False when dropped.
+        `to`: only to that one of `peers` (a server link's client); None: to every peer."""
         self._last_tx_ok = False
-        self.mav.send(msg)  # packs, then calls _MavWriter.write -> send_bytes
+        self._to = to
+        try:
+            self.mav.send(msg)  # packs, then calls _MavWriter.write -> send_bytes
+        finally:
+            self._to = None
         return self._last_tx_ok
 
-    def send_bytes(self, data: bytes) -> bool:
+    def send_bytes(self, data: bytes, to: Any = None) -> bool:
         if self._closed:
             ok = False
         else:
-            ok = self._write(data)
+            # One argument when it goes to all: subclasses written before `to` keep working.
+            ok = self._write(data) if to is None else self._write(data, to)
         if ok:
             self.stats.tx_msgs += 1
             self.stats.tx_bytes += len(data)
@@ -260,7 +272,8 @@ class Link:
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         raise NotImplementedError
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, to: Any = None) -> bool:
+        """Write to every peer, or to `to` alone (links with one peer ignore it)."""
         raise NotImplementedError
 
     def _close_transport(self) -> None:
@@ -286,6 +299,10 @@ class Link:
         self._ever_connected = True
         self.connected = True
         self._announce = True  # on_connect fires at the end of poll(), once per poll
+
+    def _joined(self, peer: Any) -> None:
+        for obs in self._observers:
+            obs.peer_joined(self, peer)
 
     def _error(self, exc: BaseException | str) -> None:
         self.stats.io_errors += 1
@@ -334,7 +351,7 @@ class _RetryingStreamLink(Link):
         except OSError as e:
             self._lost(e)
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, to: Any = None) -> bool:
         st = self._st
         if st is None:
             return False
@@ -559,6 +576,7 @@ class TcpServerLink(Link):
             if self._ep is not None:
                 self._ep.register(s.fileno(), select.EPOLLIN)
             self._connected_now()
+            self._joined(peer)
 
     def _read_client(self, fd: int, st: _Stream, budget: int, out: list[MAVLinkMessage]) -> int:
         st.mav.signing = self.mav.signing  # verify with whatever signing the lead set up
@@ -594,9 +612,11 @@ class TcpServerLink(Link):
         st.obj.close()
         self.connected = bool(self._clients)
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, to: Any = None) -> bool:
         ok = False
         for fd, st in list(self._clients.items()):
+            if to is not None and st.peer != to:
+                continue
             try:
                 ok = st.put(data) or ok
             except OSError as e:
@@ -659,7 +679,7 @@ class UdpLink(Link):
 
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         mav, sock, view, peers = self.mav, self._sock, self._rxview, self._peers
-        new_peer = False
+        joined: list[Any] = []
         total = 0
         while total < max_bytes:
             try:
@@ -673,7 +693,7 @@ class UdpLink(Link):
             if self.listen:
                 last = peers.get(peer)
                 if last is None or now_s - last > UDP_PEER_TTL_S:
-                    new_peer = True
+                    joined.append(peer)
                 peers[peer] = now_s
             self._feed(mav, view[:n], peer, out)
             if mav.buf_index < len(mav.buf):  # truncated frame at the datagram's end
@@ -683,8 +703,10 @@ class UdpLink(Link):
         if self.listen:
             if now_s >= self._next_expiry:
                 self._expire(now_s)
-            if new_peer:
+            if joined:
                 self._connected_now()
+                for peer in joined:
+                    self._joined(peer)
 
     def _expire(self, now_s: float) -> None:
         # Cheap sweep at most once a second; also keeps the peer table from growing forever.
@@ -693,10 +715,13 @@ class UdpLink(Link):
             del self._peers[a]
         self.connected = bool(self._peers)
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, to: Any = None) -> bool:
         sock = self._sock
         if not self.listen:
             return self._sendto(sock, data, self._dest)
+        if to is not None:
+            t = self._peers.get(to)
+            return t is not None and self._now - t <= UDP_PEER_TTL_S and self._sendto(sock, data, to)
         ok = False
         now = self._now
         for addr, t in self._peers.items():

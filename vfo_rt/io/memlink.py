@@ -26,7 +26,7 @@ class MemoryLink(Link):
         while self.inbox:
             self._feed(self.mav, self.inbox.pop(0), None, out)
 
-    def _write(self, data: bytes) -> bool:
+    def _write(self, data: bytes, to: Any = None) -> bool:
         self.sent.append(bytes(data))
         return True
 
