@@ -162,3 +162,28 @@ def test_signing_end_to_end(tmp_path):
 def test_mavutil_accepts_key():
     # pymavlink's own setup_signing is what ground stations scripts use; keep it importable
     assert hasattr(mavutil.mavfile, "setup_signing")
+
+
+def test_build_service_signs_every_ground_station_link(tmp_path):
+    import argparse
+
+    from vfo_rt.cli.cmd_run import add_run_options, build_service
+
+    keyfile = tmp_path / "key"
+    keyfile.write_text(KEY.hex())
+    p = argparse.ArgumentParser()
+    add_run_options(p)
+    args = p.parse_args(["--vehicle", "udpin:127.0.0.1:0", "--gcs", "udpin:127.0.0.1:0",
+                         "--gcs", "udpin:127.0.0.1:0", "--no-state", "--signing-key",
+                         str(keyfile), "--tlog", str(tmp_path / "run.tlog")])
+    svc = build_service(args)
+    try:
+        assert len(svc.gcs) == 2
+        assert all(link.signing is not None and link.mav.signing is link.signing
+                   and link.signing.secret_key == KEY for link in svc.gcs)
+        assert sorted(link.signing.link_id for link in svc.gcs) == [1, 2]
+        assert svc.vehicle.signing is None and svc.vehicle.mav.signing.secret_key is None
+        assert refused_count(svc.gcs) == 0
+    finally:
+        svc.close()
+    assert (tmp_path / "run.tlog").exists()
