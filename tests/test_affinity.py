@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.e2e import Processes, start_service, start_sim
 from vfo_rt.cli.demo import DemoConfig, load_mission, pin_cpu, service_argv, sim_argv
 from vfo_rt.io import affinity
+from vfo_rt.testing import Harness, start_service, start_sim
 
 needs_affinity = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"),
                                     reason="no sched_setaffinity on this OS")
@@ -64,7 +64,7 @@ def _wait_for(cond, timeout_s: float = 10.0) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
 def test_sim_and_service_processes_run_on_the_cpus_asked_for():
     cpu = str(max(affinity.allowed_cpus() or {0}))
-    procs = Processes()
+    procs = Harness()
     try:
         sim, port = start_sim(procs, "--lockstep", f"--cpus={cpu}")
         svc, _gcs = start_service(procs, port, "--clock", "vehicle", "--no-state",
@@ -75,7 +75,7 @@ def test_sim_and_service_processes_run_on_the_cpus_asked_for():
         for task in Path(f"/proc/{svc.pid}/task").iterdir():
             status = (task / "status").read_text()
             assert f"Cpus_allowed_list:\t{cpu}" in status
-        first = svc.stdout.readline()
+        first = procs.wait_for(svc, r".*\n").group(0)  # its first line of output
         assert f"CPUs {cpu}" in first, first
     finally:
         procs.close()

@@ -12,9 +12,9 @@ from dataclasses import replace
 
 import pytest
 
-from tests.e2e import Processes, free_port, start_sim
 from vfo_rt.core.geo import ned_to_latlon
 from vfo_rt.mission.files import builtin_mission, read_mission_file, write_mission_file
+from vfo_rt.testing import Harness, free_port, start_sim
 
 MAVPROXY = shutil.which("mavproxy.py")
 HOME = (-35.363261, 149.165230)
@@ -68,7 +68,7 @@ def global_mission(path) -> None:
 def test_mavproxy_flies_a_mission(tmp_path):
     mission = tmp_path / "simA_global.waypoints"
     global_mission(mission)
-    procs = Processes()
+    procs = Harness()
     mp = None
     try:
         _sim, port = start_sim(procs, "--lockstep", "--start", "0,-4,3.5",

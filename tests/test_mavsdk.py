@@ -25,10 +25,9 @@ from mavsdk.plugins.mission_raw.mission_raw import (  # noqa: E402
 from mavsdk.plugins.param.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry.telemetry import FlightMode, Telemetry  # noqa: E402
 
-from tests.e2e import Processes, start_sim  # noqa: E402
-from tools.procs import free_port  # noqa: E402
 from vfo_rt.core.geo import latlon_to_ned, ned_to_latlon  # noqa: E402
 from vfo_rt.mission.files import builtin_mission, read_mission_file  # noqa: E402
+from vfo_rt.testing import Harness, free_port, start_sim  # noqa: E402
 
 GLOBAL_RELATIVE_ALT = 3  # MAV_FRAME_GLOBAL_RELATIVE_ALT: x, y = lat, lon * 1e7 in MISSION_ITEM_INT
 
@@ -58,7 +57,7 @@ def _raw_items(home_lat: float, home_lon: float, points=None) -> list[MissionIte
 
 @pytest.fixture
 def rig():
-    procs = Processes()
+    procs = Harness()
     m = None
     try:
         _sim, port = start_sim(procs, "--speedup=10", "--start=-1.5708,-4,3.5")

@@ -9,8 +9,9 @@ import sys
 import pytest
 from pymavlink import mavwp
 
-from tests.e2e import Processes, free_port, start_sim
 from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.testing import Harness as Processes
+from vfo_rt.testing import free_port, start_sim
 
 
 def mission_cli(*args: str) -> subprocess.CompletedProcess:

@@ -10,20 +10,20 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, start_service, start_sim
 from vfo_rt.cli.mission_client import download, upload
 from vfo_rt.mavlink.params import PARAM_DEFS
 from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.testing import GroundStation, Harness, start_service, start_sim
 
 
 @pytest.fixture
 def gcs():
-    procs = Processes()
+    procs = Harness()
     g = None
     try:
         _sim, port = start_sim(procs, "--lockstep")
         _svc, gport = start_service(procs, port, "--clock", "vehicle", "--no-state")
-        g = Gcs(gport)  # QGC is sys 255 comp 190, as here
+        g = GroundStation(gport)  # QGC is sys 255 comp 190, as here
         yield g
     finally:
         if g is not None:

@@ -11,24 +11,25 @@ from dataclasses import replace
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, same_mission, start_service, start_sim
 from tests.paper import tables
 from vfo_rt.cli.mission_client import MissionTransferError, download, upload
+from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
 from vfo_rt.mission.items import to_mission_item_int
+from vfo_rt.testing import GroundStation, Harness, same_mission, start_service, start_sim
 
 START = "0,-4,3.5"
 
 
 @pytest.fixture
 def rig(tmp_path):
-    procs = Processes()
+    procs = Harness()
     gcs = None
     try:
         _sim, port = start_sim(procs, "--lockstep", "--start", START)
         _svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", "100",
                                     "--state-dir", str(tmp_path / "state"))
-        gcs = Gcs(gport)
+        gcs = GroundStation(gport)
         gcs.wait_heartbeat()
         yield gcs
     finally:
@@ -37,11 +38,11 @@ def rig(tmp_path):
         procs.close()
 
 
-def fly(gcs: Gcs, mission: str, profile: int = 0) -> dict[int, float]:
+def fly(gcs: GroundStation, mission: str, profile: int = 0) -> dict[int, float]:
     assert gcs.set_param("VFO_PROFILE", profile).param_value == profile
     upload(gcs.conn, read_mission_file(builtin_mission(mission)))
     assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED
-    assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+    assert gcs.set_mode(modes.AUTO).result == mav.MAV_RESULT_ACCEPTED
     done = gcs.wait_text(r"Mission complete", timeout=90)
     assert done, gcs.statustexts
     times = {}

@@ -9,10 +9,11 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, start_service, start_sim
 from tests.paper import tables
 from vfo_rt.cli.mission_client import upload
+from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.testing import GroundStation, Harness, start_service, start_sim
 
 START = "0,-4,3.5"
 SPEEDUP = "10"
@@ -20,7 +21,7 @@ SPEEDUP = "10"
 
 @pytest.fixture
 def procs():
-    p = Processes()
+    p = Harness()
     try:
         yield p
     finally:
@@ -39,14 +40,14 @@ def test_sim_a_in_real_time_speedup_10(procs, tmp_path):
     _sim, port = start_sim(procs, "--speedup", SPEEDUP, "--start", START)
     _svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", "50",
                                 "--no-state")
-    gcs = Gcs(gport)
+    gcs = GroundStation(gport)
     try:
         gcs.wait_heartbeat()
         assert gcs.set_param("VFO_PROFILE", 0).param_value == 0
         items = read_mission_file(builtin_mission("simA"))
         upload(gcs.conn, items)
         assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED
-        assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+        assert gcs.set_mode(modes.AUTO).result == mav.MAV_RESULT_ACCEPTED
         t0 = time.monotonic()
         assert gcs.wait_text(r"Mission complete", timeout=30), gcs.statustexts
         wall = time.monotonic() - t0
@@ -70,12 +71,12 @@ def test_service_carries_on_when_the_simulator_restarts(procs):
     sim, port = start_sim(procs, "--speedup", SPEEDUP, "--start", START)
     _svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", "50",
                                 "--no-state")
-    gcs = Gcs(gport)
+    gcs = GroundStation(gport)
     try:
         gcs.wait_heartbeat()
         upload(gcs.conn, read_mission_file(builtin_mission("simA")))
         assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED
-        assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+        assert gcs.set_mode(modes.AUTO).result == mav.MAV_RESULT_ACCEPTED
         assert gcs.wait_text(r"Reached waypoint #1 ", timeout=10)
         sim.terminate()
         sim.wait(5)
@@ -93,7 +94,7 @@ def test_service_carries_on_when_the_simulator_restarts(procs):
                 break
             assert time.monotonic() < deadline, "arming refused after the simulator came back"
             time.sleep(0.2)
-        assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+        assert gcs.set_mode(modes.AUTO).result == mav.MAV_RESULT_ACCEPTED
         # it drives on toward the current item (way-point 2) of the mission it had
         assert gcs.wait_text(r"Reached waypoint #2 ", timeout=15), gcs.statustexts
     finally:

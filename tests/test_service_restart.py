@@ -9,10 +9,10 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, free_port, same_mission, start_service
 from vfo_rt.cli.mission_client import download, upload
 from vfo_rt.io.state_store import StateStore
 from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.testing import GroundStation, Harness, free_port, same_mission, start_service
 
 
 def wait_saved(state_dir, timeout_s: float = 5.0) -> None:
@@ -32,10 +32,10 @@ def test_mission_and_parameters_survive_a_restart(tmp_path, sig):
     state = tmp_path / "state"
     nowhere = free_port(kind=1)  # a TCP port nobody listens on
     items = read_mission_file(builtin_mission("simA"))
-    procs = Processes()
+    procs = Harness()
     try:
         svc, gport = start_service(procs, nowhere, "--state-dir", str(state))
-        gcs = Gcs(gport)
+        gcs = GroundStation(gport)
         gcs.wait_heartbeat()
         upload(gcs.conn, items)
         assert gcs.set_param("WP_SPEED", 0.3).param_value == pytest.approx(0.3)
@@ -47,7 +47,7 @@ def test_mission_and_parameters_survive_a_restart(tmp_path, sig):
         assert rc == (0 if sig == signal.SIGTERM else -signal.SIGKILL)
 
         _svc2, gport2 = start_service(procs, nowhere, "--state-dir", str(state))
-        gcs = Gcs(gport2)
+        gcs = GroundStation(gport2)
         hb = gcs.wait_heartbeat()
         assert hb.custom_mode == 4 and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
         assert same_mission(download(gcs.conn), items)

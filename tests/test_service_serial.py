@@ -15,10 +15,11 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, start_service, start_sim_serial
 from tests.paper import tables
 from vfo_rt.cli.mission_client import upload
+from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
+from vfo_rt.testing import GroundStation, Harness, start_service, start_sim_serial
 
 
 class NullModem:
@@ -74,19 +75,19 @@ def modem() -> Iterator[NullModem]:
 
 
 def test_sim_a_in_lockstep_over_a_serial_line(modem):
-    procs = Processes()
+    procs = Harness()
     gcs = None
     try:
         start_sim_serial(procs, modem.path_a, "--lockstep", "--start", "0,-4,3.5")
         _svc, gport = start_service(procs, modem.path_b, "--clock", "vehicle", "--rate-hz", "100",
                                     "--no-state")
-        gcs = Gcs(gport)
+        gcs = GroundStation(gport)
         gcs.wait_heartbeat()
         assert gcs.set_param("VFO_PROFILE", 0).param_value == 0
         items = read_mission_file(builtin_mission("simA"))
         upload(gcs.conn, items)
         assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED
-        assert gcs.set_mode(10).result == mav.MAV_RESULT_ACCEPTED
+        assert gcs.set_mode(modes.AUTO).result == mav.MAV_RESULT_ACCEPTED
         assert gcs.wait_text(r"Mission complete", timeout=60), gcs.statustexts
         times = {}
         for t in gcs.statustexts:

@@ -21,6 +21,7 @@ from firmware_sim.plant import IdealPlant
 from firmware_sim.vehicle import Vehicle, VehicleConfig
 from vfo_rt.io.clock import SimClock
 from vfo_rt.io.links import Link
+from vfo_rt.mavlink.modes import AUTO, GUIDED, HOLD
 from vfo_rt.mission.files import builtin_mission, read_mission_file
 from vfo_rt.mission.items import MissionItem, to_mission_item_int
 from vfo_rt.service.service import Service, ServiceConfig
@@ -190,7 +191,6 @@ class Rig:
 # ==========================================================================================
 
 ACC, DEN, UNS = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_UNSUPPORTED
-HOLD, AUTO, GUIDED = 4, 10, 15
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import Gcs, Processes, start_service, start_sim
 from vfo_rt.io.clock import SimClock
 from vfo_rt.io.memlink import MemoryLink as ByteLink
 from vfo_rt.io.memlink import encoder
@@ -24,6 +23,9 @@ from vfo_rt.mavlink.signing import (
     refused_count,
 )
 from vfo_rt.service.service import Service, ServiceConfig
+from vfo_rt.testing import GroundStation as Gcs
+from vfo_rt.testing import Harness as Processes
+from vfo_rt.testing import start_service, start_sim
 
 KEY = bytes(range(32))
 

@@ -9,18 +9,15 @@ from __future__ import annotations
 
 import gc
 import math
-import os
-import re
 import statistics
 import subprocess
-import sys
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tools.procs import stop_processes
+from vfo_rt import testing
+from vfo_rt.testing import Harness
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,52 +94,19 @@ def repeat_interleaved(fns: dict[str, Callable[[], float]], repeats: int) -> dic
 # --- processes -------------------------------------------------------------------------------
 
 
-class Procs:
-    """Child processes started by one benchmark; close() ends exactly those (by their pid)."""
-
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, args: list[str], stderr: int | None = subprocess.DEVNULL) -> subprocess.Popen:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, text=True,
-                             stdout=subprocess.PIPE, stderr=stderr)
-        self.procs.append(p)
-        return p
-
-    def stop(self, p: subprocess.Popen) -> None:
-        stop_processes([p])
-
-    def close(self) -> None:
-        stop_processes(self.procs)
-        self.procs.clear()
-
-
 @contextmanager
-def processes() -> Iterator[Procs]:
-    procs = Procs()
-    try:
-        yield procs
-    finally:
-        procs.close()
+def processes() -> Iterator[Harness]:
+    """The child processes of one benchmark (run from the checkout, so `-m tools.x` works);
+    all stopped on the way out."""
+    with Harness(cwd=ROOT) as h:
+        yield h
 
 
-def start_sim(procs: Procs, *extra: str, prefix: list[str] | None = None,
+def start_sim(procs: Harness, *extra: str, prefix: list[str] | None = None,
               start: tuple[float, float, float] = SIMA_START) -> tuple[subprocess.Popen, int]:
     """vfo-sim on a free TCP port at `start` (theta, x, y); returns (process, port) once it
     listens. `prefix` goes before "-m firmware_sim" (e.g. a profiler)."""
-    theta, x, y = start
-    p = procs.start([*(prefix or []), "-m", "firmware_sim", "--tcp", "127.0.0.1:0", "--quiet",
-                     f"--start={theta},{x},{y}", *extra])
-    deadline = time.monotonic() + 15
-    while time.monotonic() < deadline:
-        line = p.stdout.readline() if p.stdout else ""
-        m = re.search(r"listening on tcp:127\.0\.0\.1:(\d+)", line or "")
-        if m:
-            return p, int(m.group(1))
-        if p.poll() is not None:
-            break
-    raise RuntimeError("vfo-sim did not start")
+    return testing.start_sim(procs, *extra, start=start, prefix=prefix or ())
 
 
 def vm_rss_kib(pid: int) -> int:

@@ -13,16 +13,13 @@ notes say where their wall time goes.
 from __future__ import annotations
 
 import pstats
-import re
 import signal
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 from tools.bench_common import (
     BenchConfig,
-    Procs,
     Result,
     Row,
     at_least,
@@ -32,67 +29,10 @@ from tools.bench_common import (
     start_sim,
 )
 from tools.bench_profile import describe
-from tools.procs import free_port
+from vfo_rt.mavlink import modes
+from vfo_rt.testing import GroundStation, Harness, start_service
 
 RATE_HZ = 50.0
-MODE_AUTO = 10
-
-
-class Gcs:
-    """A bare ground station: commands, parameter writes, STATUSTEXT with arrival times."""
-
-    def __init__(self, port: int) -> None:
-        from vfo_rt.cli import mission_client
-
-        self.conn = mission_client.connect(f"udpout:127.0.0.1:{port}")
-        self.texts: list[tuple[float, str]] = []
-        if mission_client.wait_heartbeat(self.conn, 1, timeout_s=20.0) is None:
-            raise RuntimeError("no heartbeat from vfo-rt")
-        self.conn.target_system, self.conn.target_component = 1, 1
-
-    def close(self) -> None:
-        self.conn.close()
-
-    def recv(self, types: list[str], timeout: float, cond: Any = None) -> Any:
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            m = self.conn.recv_match(blocking=True, timeout=min(left, 0.01))
-            if m is None:
-                continue
-            t = m.get_type()
-            if t == "STATUSTEXT":
-                self.texts.append((time.monotonic(), str(m.text)))
-            if t in types and (cond is None or cond(m)):
-                return m
-        return None
-
-    def command(self, cmd: int, *params: float) -> Any:
-        p = [*params] + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
-        ack = self.recv(["COMMAND_ACK"], 5.0, lambda m: m.command == cmd)
-        if ack is None or ack.result != 0:
-            raise RuntimeError(f"command {cmd} refused: {ack}")
-        return ack
-
-    def set_param(self, name: str, value: float) -> None:
-        from pymavlink.dialects.v20 import ardupilotmega as mav
-
-        self.conn.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
-        if self.recv(["PARAM_VALUE"], 5.0, lambda m: m.param_id.rstrip("\x00") == name) is None:
-            raise RuntimeError(f"no PARAM_VALUE for {name}")
-
-    def wait_text(self, pattern: str, timeout: float) -> tuple[float, re.Match]:
-        rx = re.compile(pattern)
-        seen = 0
-        deadline = time.monotonic() + timeout
-        while True:
-            for t, text in self.texts[seen:]:
-                if m := rx.search(text):
-                    return t, m
-            seen = len(self.texts)
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"no STATUSTEXT matching {pattern!r}: {self.texts}")
-            self.recv(["STATUSTEXT"], 0.05)
 
 
 def _cpu_s(pid: int) -> tuple[float, float]:
@@ -112,13 +52,11 @@ def _ctx_switches(pid: int) -> int:
     return n
 
 
-def fly_sima(procs: Procs, profile_dir: Path | None = None, cpu: int | None = None
+def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = None
              ) -> dict[str, float]:
     """One lockstep SimA flight; returns speed and per-process CPU. cpu: run both processes
     there (--cpus), as `vfo-rt demo --lockstep` does."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
-
-    from vfo_rt.cli import mission_client
 
     def prof(name: str) -> list[str]:
         return ["-m", "tools.bench_profile", str(profile_dir / name)] if profile_dir else []
@@ -126,24 +64,25 @@ def fly_sima(procs: Procs, profile_dir: Path | None = None, cpu: int | None = No
     pin = [] if cpu is None else [f"--cpus={cpu}"]
     sim, port = start_sim(procs, "--lockstep", f"--odom-rate={RATE_HZ:g}", *pin,
                           prefix=prof("sim.prof"))
-    gport = free_port()
-    svc = procs.start([*prof("svc.prof"), "-m", "vfo_rt.cli", "run", "--vehicle",
-                       f"tcp:127.0.0.1:{port}", "--gcs", f"udpin:127.0.0.1:{gport}",
-                       "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}", "--no-state", *pin])
-    gcs = Gcs(gport)
+    svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}",
+                               "--no-state", *pin, prefix=prof("svc.prof"))
+    # no heartbeats, as before: the flight's timing is the service's and the sim's alone; a
+    # 10 ms poll, since the wall time is taken when a STATUSTEXT arrives
+    gcs = GroundStation(gport, heartbeat_period_s=None, poll_s=0.01)
     try:
-        gcs.set_param("VFO_PROFILE", 0)  # the paper's speed profile (45), as simulate() uses
-        mission_client.upload(gcs.conn, sima_items())
-        gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        gcs.wait_heartbeat(20.0)
+        gcs.ensure_param("VFO_PROFILE", 0)  # the paper's speed profile (45), as simulate() uses
+        gcs.upload(sima_items(), progress=None)
+        gcs.require(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         cpu0 = {"sim": _cpu_s(sim.pid), "svc": _cpu_s(svc.pid)}
         ctx0 = {"sim": _ctx_switches(sim.pid), "svc": _ctx_switches(svc.pid)}
         if profile_dir:
             for p in (sim, svc):
                 p.send_signal(signal.SIGUSR1)  # tools.bench_profile: start profiling
-        gcs.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_AUTO)
+        gcs.require(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.AUTO)
         t0 = time.monotonic()
         n_wp = sum(1 for it in sima_items() if it.seq > 0)
-        t1, m = gcs.wait_text(rf"Reached waypoint #{n_wp} at ([\d.]+) s", timeout=120.0)
+        t1, m = gcs.expect_text(rf"Reached waypoint #{n_wp} at ([\d.]+) s", timeout=120.0)
         wall = t1 - t0
         if profile_dir:
             for p in (sim, svc):

@@ -23,6 +23,7 @@ import json
 import math
 import os
 import socket
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,7 +35,6 @@ from typing import Any
 
 from tools.bench_common import (
     BenchConfig,
-    Procs,
     Result,
     Row,
     Target,
@@ -45,9 +45,10 @@ from tools.bench_common import (
 )
 from vfo_rt.io import affinity
 from vfo_rt.io.clock import WallClock
+from vfo_rt.mavlink import modes
+from vfo_rt.testing import Harness
 
 RATES = (50.0, 100.0, 200.0, 500.0)
-MODE_AUTO = 10
 
 
 @dataclass
@@ -97,7 +98,7 @@ def coinciding(overruns: list[tuple[float, float]], stalls: list[tuple[float, fl
     return n
 
 
-def _rig(procs: Procs, rate_hz: float, state_dir: Path, wall: Any = None,
+def _rig(procs: Harness, rate_hz: float, state_dir: Path, wall: Any = None,
          phase_lock: bool | None = None, sim_cpus: str | None = None
          ) -> tuple[Any, socket.socket]:
     """A Service flying laps (lap_items) against a fresh real-time vfo-sim; returns (service,
@@ -131,7 +132,7 @@ def _rig(procs: Procs, rate_hz: float, state_dir: Path, wall: Any = None,
     res, why = svc.arm(False)
     if res != 0:
         raise RuntimeError(f"arm refused: {why}")
-    res, why = svc.set_mode(MODE_AUTO)
+    res, why = svc.set_mode(modes.AUTO)
     if res != 0:
         raise RuntimeError(f"AUTO refused: {why}")
     _run_for(svc, 1.0)  # firmware in GUIDED and armed, the rover under way
@@ -194,7 +195,8 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             svc.stats.reset()
             n = round(seconds * rate_hz)
             bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
-                                f"{seconds:g}"]) if floor else None
+                                f"{seconds:g}"], stdout=subprocess.PIPE,
+                               stderr=subprocess.DEVNULL, text=True) if floor else None
             with realtime(fifo):
                 st0 = host_steal_s()
                 w0, c0 = time.monotonic(), time.process_time()

@@ -18,7 +18,6 @@ from typing import Any
 
 from tools.bench_common import (
     BenchConfig,
-    Procs,
     Result,
     Row,
     at_most,
@@ -26,7 +25,7 @@ from tools.bench_common import (
     processes,
     vm_rss_kib,
 )
-from tools.procs import free_port
+from vfo_rt.testing import Harness, free_port, start_service
 
 MAX_ITEMS = 10_000  # vfo_rt.mission_protocol.DEFAULT_MAX_ITEMS, home included
 
@@ -62,15 +61,12 @@ def _upload_s(conn: Any, items: list[Any]) -> float:
     return time.perf_counter() - t0
 
 
-def start_service(procs: Procs) -> tuple[Any, int]:
+def start_lonely_service(procs: Harness) -> tuple[Any, int]:
     """`vfo-rt run` with no firmware and a udpin ground-station port; returns (process, port)."""
-    gport = free_port()
-    p = procs.start(["-m", "vfo_rt.cli", "run", "--vehicle", f"tcp:127.0.0.1:{free_port()}",
-                     "--gcs", f"udpin:127.0.0.1:{gport}", "--no-state"])
-    return p, gport
+    return start_service(procs, free_port(), "--no-state")
 
 
-def start_responder(procs: Procs) -> tuple[Any, int]:
+def start_responder(procs: Harness) -> tuple[Any, int]:
     port = free_port()
     p = procs.start(["-m", "tools.bench_mission", "responder", str(port)])
     return p, port
@@ -81,7 +77,7 @@ def bench_mission(cfg: BenchConfig) -> Result:
     repeats = 1 if cfg.tiny else (3 if cfg.quick else 7)
     res = Result()
     with processes() as procs:
-        _svc, sport = start_service(procs)
+        _svc, sport = start_lonely_service(procs)
         _resp, rport = start_responder(procs)
         svc_conn, resp_conn = _connect(sport), _connect(rport)
         try:
@@ -107,7 +103,7 @@ def bench_mission(cfg: BenchConfig) -> Result:
 def bench_memory(cfg: BenchConfig) -> Result:
     n = 200 if cfg.tiny else MAX_ITEMS
     with processes() as procs:
-        svc, sport = start_service(procs)
+        svc, sport = start_lonely_service(procs)
         resp, rport = start_responder(procs)
         svc_conn, resp_conn = _connect(sport), _connect(rport)
         try:

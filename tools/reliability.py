@@ -15,7 +15,6 @@ Every wait is bounded, every process, socket and thread is closed on the way out
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import math
 import os
@@ -40,7 +39,6 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tools.fault_relay import TcpRelay, UdpRelay
-from tools.procs import free_port, stop_processes
 from vfo_rt.cli.mission_client import (
     ITEM_TIMEOUT_S,
     MissionTransferError,
@@ -48,14 +46,23 @@ from vfo_rt.cli.mission_client import (
     download,
     upload,
 )
+from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
-from vfo_rt.mission.items import GLOBAL_FRAMES, MissionItem
+from vfo_rt.mission.items import MissionItem
+from vfo_rt.testing import (
+    GroundStation,
+    Harness,
+    accepted,
+    free_port,
+    same_mission,
+    start_service,
+    start_sim,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 LO = "127.0.0.1"
 START = "0,-4,3.5"  # SimA's initial pose (theta, north, east), as in the paper
 SIMA_WAYPOINTS = [1, 2, 3, 4, 5]
-MODE_HOLD, MODE_AUTO = 4, 10
 SUCCESS, CLEAN, CORRUPT = "success", "clean failure", "corruption"
 UNCONFIRMED = "unconfirmed"  # upload_loss: error reported, yet the new mission is in place
 LOOP_STATS_MSG_ID = 253  # MAV_CMD_REQUEST_MESSAGE param1: loop statistics as STATUSTEXT
@@ -125,92 +132,9 @@ class ScenarioResult:
 
 
 # ---- processes ------------------------------------------------------------------------------
-class Rig:
-    """Processes (stdout/stderr to log files in a temp dir) and anything else to close."""
-
-    def __init__(self) -> None:
-        self.dir = Path(tempfile.mkdtemp(prefix="vfo-rel-"))
-        self.procs: list[subprocess.Popen[bytes]] = []
-        self.logs: dict[int, Path] = {}
-        self.stack = contextlib.ExitStack()
-
-    def __enter__(self) -> Rig:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def start(self, name: str, args: Sequence[str]) -> subprocess.Popen[bytes]:
-        path = self.dir / f"{name}-{len(self.procs)}.log"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(path, "wb") as out:
-            p = subprocess.Popen(
-                [sys.executable, *args],
-                cwd=ROOT,
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        self.procs.append(p)
-        self.logs[p.pid] = path
-        return p
-
-    def log_text(self, p: subprocess.Popen[bytes]) -> str:
-        try:
-            return self.logs[p.pid].read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def tail(self, p: subprocess.Popen[bytes], n: int = 5) -> list[str]:
-        return self.log_text(p).splitlines()[-n:]
-
-    @staticmethod
-    def stop(p: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
-        stop_processes([p], sig)
-
-    def close(self) -> None:
-        try:
-            self.stack.close()
-        finally:
-            stop_processes(self.procs)
-            shutil.rmtree(self.dir, ignore_errors=True)
-
-
-def start_sim(rig: Rig, *extra: str, port: int = 0) -> tuple[subprocess.Popen[bytes], int]:
-    """The simulator on loopback TCP (port 0: a free one); returns once it listens."""
-    p = rig.start("sim", ["-m", "firmware_sim", "--tcp", f"{LO}:{port}", "--quiet", *extra])
-    rx = re.compile(r"listening on tcp:127\.0\.0\.1:(\d+)")
-    deadline = time.monotonic() + 15
-    while time.monotonic() < deadline:
-        if m := rx.search(rig.log_text(p)):
-            return p, int(m.group(1))
-        if p.poll() is not None:
-            break
-        time.sleep(0.02)
-    raise RuntimeError(f"simulator did not start: {rig.tail(p)}")
-
-
-def start_service(
-    rig: Rig,
-    vehicle_port: int,
-    *extra: str,
-    gcs_port: int | None = None,
-    more_gcs: Sequence[str] = (),
-) -> tuple[subprocess.Popen[bytes], int]:
-    gcs_port = gcs_port or free_port()
-    args = [
-        "-m",
-        "vfo_rt.cli",
-        "run",
-        "--vehicle",
-        f"tcp:{LO}:{vehicle_port}",
-        "--gcs",
-        f"udpin:{LO}:{gcs_port}",
-    ]
-    for url in more_gcs:
-        args += ["--gcs", url]
-    return rig.start("service", [*args, *extra]), gcs_port
+def trial_harness() -> Harness:
+    """The processes of one trial (logs in a temp dir), run from the checkout."""
+    return Harness(cwd=ROOT)
 
 
 def rss_kb(pid: int) -> int | None:
@@ -234,139 +158,10 @@ def cpu_s(pid: int) -> float | None:
 
 
 # ---- a ground station -----------------------------------------------------------------------
-class Gcs:
-    """A small ground station (pymavlink, MAVLink 2) that keeps a log of what it heard."""
-
-    def __init__(self, port: int, sysid: int = 255, compid: int = 190) -> None:
-        self.conn = connect(f"udpout:{LO}:{port}", source_system=sysid, source_component=compid)
-        self.sysid = sysid
-        self.texts: list[tuple[float, str]] = []
-        self.reached: list[int] = []
-        self.modes: list[tuple[float, int, bool]] = []  # service heartbeats: t, mode, armed
-        self.beating = True
-        self.last_beat = -math.inf
-        self._chunks: dict[int, list[str]] = {}
-
-    def close(self) -> None:
-        self.conn.close()
-
-    def beat(self) -> None:
-        now = time.monotonic()
-        if self.beating and now - self.last_beat >= 0.5:
-            self.last_beat = now
-            self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-
-    def _book(self, m: Any) -> None:
-        t = m.get_type()
-        now = time.monotonic()
-        if t == "STATUSTEXT":
-            text = str(m.text).split("\x00", 1)[0]
-            cid = int(getattr(m, "id", 0) or 0)
-            if cid:  # a chunk of a long text: join until the short (last) chunk
-                parts = self._chunks.setdefault(cid, [])
-                parts.append(text)
-                if len(text) < 50 or len(parts) >= 8:
-                    self.texts.append((now, "".join(self._chunks.pop(cid))))
-            else:
-                self.texts.append((now, text))
-        elif t == "MISSION_ITEM_REACHED":
-            self.reached.append(int(m.seq))
-        elif t == "HEARTBEAT" and m.get_srcSystem() == 1 and m.get_srcComponent() == 1:
-            self.modes.append(
-                (now, int(m.custom_mode), bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED))
-            )
-
-    def recv(
-        self,
-        types: Sequence[str] | None = None,
-        timeout: float = 5.0,
-        cond: Callable[[Any], bool] | None = None,
-    ) -> Any | None:
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            self.beat()
-            m = self.conn.recv_match(blocking=True, timeout=min(0.05, left))
-            if m is None:
-                continue
-            self._book(m)
-            if (types is None or m.get_type() in types) and (cond is None or cond(m)):
-                return m
-        return None
-
-    def idle(self, seconds: float) -> None:
-        """Listen (and keep beating) for `seconds`."""
-        self.recv(["__none__"], seconds)
-
-    def wait_service(self, timeout: float = 15.0) -> Any:
-        m = self.recv(
-            ["HEARTBEAT"], timeout, lambda m: m.get_srcSystem() == 1 and m.get_srcComponent() == 1
-        )
-        if m is None:
-            raise TimeoutError("no heartbeat from the service")
-        self.conn.target_system, self.conn.target_component = 1, 1
-        return m
-
-    def command(self, cmd: int, *params: float, timeout: float = 3.0, tries: int = 2) -> Any:
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        for _ in range(tries):
-            self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
-            ack = self.recv(["COMMAND_ACK"], timeout, lambda m: m.command == cmd)
-            if ack is not None:
-                return ack
-        return None
-
-    def accepted(self, cmd: int, *params: float) -> bool:
-        ack = self.command(cmd, *params)
-        return ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
-
-    def arm(self) -> bool:
-        return self.accepted(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-
-    def set_mode(self, mode: int) -> bool:
-        return self.accepted(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
-
-    def set_param(self, name: str, value: float, tries: int = 3) -> Any:
-        for _ in range(tries):
-            self.conn.mav.param_set_send(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
-            m = self.recv(["PARAM_VALUE"], 2.0, lambda m: _param_id(m) == name)
-            if m is not None:
-                return m
-        return None
-
-    def read_param(self, name: str, tries: int = 3) -> Any:
-        for _ in range(tries):
-            self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
-            m = self.recv(["PARAM_VALUE"], 2.0, lambda m: _param_id(m) == name)
-            if m is not None:
-                return m
-        return None
-
-    def position(self, timeout: float = 3.0) -> Any:
-        return self.recv(["LOCAL_POSITION_NED"], timeout)
-
-    def text_seen(self, pattern: str, since: float = -math.inf) -> tuple[float, str] | None:
-        rx = re.compile(pattern)
-        for t, text in self.texts:
-            if t >= since and rx.search(text):
-                return t, text
-        return None
-
-    def wait_text(self, pattern: str, timeout: float, since: float = -math.inf) -> bool:
-        deadline = time.monotonic() + timeout
-        while True:
-            if self.text_seen(pattern, since) is not None:
-                return True
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            self.recv(["STATUSTEXT"], left)
-
-
-def _param_id(m: Any) -> str:
-    v = m.param_id
-    if isinstance(v, bytes | bytearray):
-        v = v.decode(errors="replace")
-    return str(v).split("\x00", 1)[0]
+def trial_gcs(port: int, sysid: int = 255) -> GroundStation:
+    """The trials' ground station: commands resent once after 3 s, parameters twice after 2 s."""
+    return GroundStation(port, sysid, command_timeout_s=3.0, command_tries=2,
+                         param_timeout_s=2.0, param_tries=3)
 
 
 def _f32(v: float) -> float:
@@ -522,30 +317,6 @@ def shifted_sima(rng: random.Random) -> list[MissionItem]:
     return [replace(it, x=_on_grid(it.x + dx), y=_on_grid(it.y + dy)) for it in sima()]
 
 
-def same_mission(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
-    """Equal as the vehicle stores them: params compared as float32, x/y on the
-    MISSION_ITEM_INT grid of their frame; `current` (the vehicle's marker) ignored."""
-    if len(a) != len(b):
-        return False
-    for p, q in zip(a, b):
-        if (p.seq, p.frame, p.command, p.autocontinue) != (
-            q.seq,
-            q.frame,
-            q.command,
-            q.autocontinue,
-        ):
-            return False
-        for f in ("param1", "param2", "param3", "param4", "z"):
-            u, v = _f32(getattr(p, f)), _f32(getattr(q, f))
-            if not (u == v or (math.isnan(u) and math.isnan(v))):
-                return False
-        scale = 1e7 if p.frame in GLOBAL_FRAMES else 1e4
-        for f in ("x", "y"):
-            if round(getattr(p, f) * scale) != round(getattr(q, f) * scale):
-                return False
-    return True
-
-
 def _download(conn: Any, tries: int = 3) -> list[MissionItem] | None:
     for _ in range(tries):
         try:
@@ -572,14 +343,14 @@ def upload_loss(
     rng = random.Random(seed)
     out: list[Trial] = []
     notes: list[str] = []
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(rig, "--start", START)
         _svc, gport = start_service(rig, port, "--no-state")
         relay = UdpRelay(0, (LO, gport), seed=seed, drop=loss).start()
         rig.stack.callback(relay.stop)
         lossy = connect(f"udpout:{LO}:{relay.port}", source_system=255, source_component=190)
         rig.stack.callback(lossy.close)
-        check = Gcs(gport, sysid=250)
+        check = trial_gcs(gport, sysid=250)
         rig.stack.callback(check.close)
         check.wait_service()
         previous = sima()
@@ -648,7 +419,7 @@ def upload_loss(
 
 # ---- driving helpers ------------------------------------------------------------------------
 def _prepare_drive(
-    gcs: Gcs, items: Sequence[MissionItem], checks: Checks, params: dict[str, float] | None = None
+    gcs: GroundStation, items: Sequence[MissionItem], checks: Checks, params: dict[str, float] | None = None
 ) -> bool:
     for name, value in {"VFO_PROFILE": 1, **(params or {})}.items():
         m = gcs.set_param(name, value)
@@ -668,13 +439,13 @@ def _prepare_drive(
     return True
 
 
-def _start_auto(gcs: Gcs, checks: Checks) -> bool:
-    return checks.need(gcs.arm(), "arm refused or not acknowledged") and checks.need(
-        gcs.set_mode(MODE_AUTO), "AUTO refused or not acknowledged"
+def _start_auto(gcs: GroundStation, checks: Checks) -> bool:
+    return checks.need(accepted(gcs.arm()), "arm refused or not acknowledged") and checks.need(
+        accepted(gcs.set_mode(modes.AUTO)), "AUTO refused or not acknowledged"
     )
 
 
-def _wait_reached(gcs: Gcs, seq: int, timeout: float) -> bool:
+def _wait_reached(gcs: GroundStation, seq: int, timeout: float) -> bool:
     deadline = time.monotonic() + timeout
     while seq not in gcs.reached and time.monotonic() < deadline:
         gcs.recv(["MISSION_ITEM_REACHED"], deadline - time.monotonic())
@@ -682,7 +453,7 @@ def _wait_reached(gcs: Gcs, seq: int, timeout: float) -> bool:
 
 
 def _check_completion(
-    gcs: Gcs,
+    gcs: GroundStation,
     checks: Checks,
     timeout: float,
     since: float = -math.inf,
@@ -734,10 +505,10 @@ ODOM_FAULTS: dict[str, tuple[str, ...]] = {
 
 def _drive_sima(sim_args: Sequence[str], svc_args: Sequence[str] = ()) -> Trial:
     checks = Checks()
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(rig, "--speedup", "5", "--start", START, *sim_args)
         svc, gport = start_service(rig, port, "--clock", "vehicle", "--no-state", *svc_args)
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         gcs.wait_service()
         if _prepare_drive(gcs, sima(), checks) and _start_auto(gcs, checks):
@@ -810,7 +581,7 @@ def _vehicle_cut_trial(
     cut_s: float, speedup: float, guided_timeout_s: float, resume_s: float, diagnose: bool
 ) -> Trial:
     checks = Checks()
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(
             rig,
             "--speedup",
@@ -825,7 +596,7 @@ def _vehicle_cut_trial(
         monitor = SimMonitor(port)
         rig.stack.callback(monitor.close)
         svc, gport = start_service(rig, relay.port, "--clock", "vehicle", "--no-state")
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         gcs.wait_service()
         if not (_prepare_drive(gcs, sima(), checks) and _start_auto(gcs, checks)):
@@ -873,10 +644,10 @@ def _vehicle_cut_trial(
             hb = gcs.modes[-1] if gcs.modes else None
             checks.info["left_in"] = None if hb is None else {"mode": hb[1], "armed": hb[2]}
             later = time.monotonic()
-            if diagnose and gcs.arm() and gcs.set_mode(MODE_AUTO):
-                checks.info["completes_after_rearm"] = gcs.wait_text(
+            if diagnose and accepted(gcs.arm()) and accepted(gcs.set_mode(modes.AUTO)):
+                checks.info["completes_after_rearm"] = bool(gcs.wait_text(
                     r"Mission complete", resume_s, later
-                )
+                ))
         checks.info["relay"] = {
             "accepted": relay.counters.accepted,
             "refused": relay.counters.refused,
@@ -908,14 +679,14 @@ def gcs_lost(
 
 def _gcs_lost_trial(enable: int, timeout_s: float, speedup: float) -> Trial:
     checks = Checks()
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(rig, "--speedup", f"{speedup:g}", "--start", START)
         listener = UdpListener()
         rig.stack.callback(listener.close)
         svc, gport = start_service(
             rig, port, "--clock", "vehicle", "--no-state", more_gcs=[f"udpout:{LO}:{listener.port}"]
         )
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         gcs.wait_service()
         params = {"FS_GCS_ENABLE": enable, "FS_GCS_TIMEOUT": timeout_s}
@@ -940,10 +711,10 @@ def _gcs_lost_trial(enable: int, timeout_s: float, speedup: float) -> Trial:
                     if "Mission complete" in text and complete is None:
                         complete = t
                 elif typ == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    seen_auto = seen_auto or m.custom_mode == MODE_AUTO
+                    seen_auto = seen_auto or m.custom_mode == modes.AUTO
                     if (
                         seen_auto
-                        and m.custom_mode == MODE_HOLD
+                        and m.custom_mode == modes.HOLD
                         and hold_hb is None
                         and complete is None
                     ):
@@ -1005,13 +776,13 @@ def sigkill_restart(
 
 def _sigkill_trial(still_s: float, speedup: float) -> Trial:
     checks = Checks()
-    with Rig() as rig:
+    with trial_harness() as rig:
         state = rig.dir / "state"
         _sim, port = start_sim(rig, "--speedup", f"{speedup:g}", "--start", START)
         gport = free_port()
         args = ("--clock", "vehicle", "--state-dir", str(state))
         svc, _ = start_service(rig, port, *args, gcs_port=gport)
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)  # closed below already; a second close is harmless
         gcs.wait_service()
         items = sima()
@@ -1022,10 +793,10 @@ def _sigkill_trial(still_s: float, speedup: float) -> Trial:
         svc.wait(5)
         gcs.close()
         svc2, _ = start_service(rig, port, *args, gcs_port=gport)
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         hb = gcs.wait_service()
-        checks.safe(hb.custom_mode == MODE_HOLD, f"restarted in mode {hb.custom_mode}, not HOLD")
+        checks.safe(hb.custom_mode == modes.HOLD, f"restarted in mode {hb.custom_mode}, not HOLD")
         checks.safe(not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, "restarted armed")
         held = _download(gcs.conn)
         checks.safe(
@@ -1055,7 +826,7 @@ def _sigkill_trial(still_s: float, speedup: float) -> Trial:
                 checks.safe(d < 1e-3, f"rover moved {d:.4f} m after the restart, disarmed")
                 span = (samples[-1].time_boot_ms - p0.time_boot_ms) / 1000
                 checks.need(span > 0.5 * still_s, f"positions span only {span:.2f} s (sim)")
-        hbs = [m for m in gcs.modes if m[1] != MODE_HOLD or m[2]]
+        hbs = [m for m in gcs.modes if m[1] != modes.HOLD or m[2]]
         checks.safe(not hbs, f"left HOLD/disarmed by itself: {hbs[:1]}")
         since = time.monotonic()
         if _start_auto(gcs, checks):
@@ -1186,13 +957,13 @@ def sim_restart(trials: int = 1, *, speedup: float = 5.0) -> ScenarioResult:
 
 def _sim_restart_trial(speedup: float) -> Trial:
     checks = Checks()
-    with Rig() as rig:
+    with trial_harness() as rig:
         # The simulator's default odometry rate is made 25 Hz, the service asks for 50 Hz:
         # 20 ms between samples shows it requested the streams again after the restart.
         sim_args = ("--speedup", f"{speedup:g}", "--start", START, "--odom-rate", "25")
         sim, port = start_sim(rig, *sim_args)
         svc, gport = start_service(rig, port, "--clock", "vehicle", "--no-state")
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         gcs.wait_service()
         if not _prepare_drive(gcs, sima(), checks):
@@ -1200,7 +971,7 @@ def _sim_restart_trial(speedup: float) -> Trial:
         last = gcs.position()
         old_ms = last.time_boot_ms if last is not None else 2**32
         t_stop = time.monotonic()
-        Rig.stop(sim)
+        rig.stop(sim)
         checks.need(gcs.wait_text(r"Odometry lost", 3.0, t_stop), "no 'Odometry lost'")
         gcs.idle(0.5)
         sim2, port2 = start_sim(rig, *sim_args, port=port)
@@ -1242,11 +1013,11 @@ def two_gcs(trials: int = 1, *, items: int = 10, item_delay_s: float = 0.1) -> S
     item per request, item_delay_s late) is in progress, and the first completes."""
     t0 = time.monotonic()
     out: list[Trial] = []
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(rig, "--start", START)
         _svc, gport = start_service(rig, port, "--no-state")
-        a = Gcs(gport, sysid=255)
-        b = Gcs(gport, sysid=254)
+        a = trial_gcs(gport, sysid=255)
+        b = trial_gcs(gport, sysid=254)
         rig.stack.callback(a.close)
         rig.stack.callback(b.close)
         a.wait_service()
@@ -1292,7 +1063,7 @@ def _slow_upload(
     result["ack"] = None
 
 
-def _two_gcs_trial(a: Gcs, b: Gcs, rng: random.Random, n: int, delay_s: float) -> Trial:
+def _two_gcs_trial(a: GroundStation, b: GroundStation, rng: random.Random, n: int, delay_s: float) -> Trial:
     checks = Checks()
     items_a = random_mission(rng, n)
     items_b = random_mission(rng, max(5, n // 2))
@@ -1351,7 +1122,7 @@ def parse_loop_stats(text: str) -> dict[str, float] | None:
     return {"tick_p99_s": float(m.group(1)) * _UNIT[m.group(2)]}
 
 
-def _request_loop_stats(gcs: Gcs) -> str | None:
+def _request_loop_stats(gcs: GroundStation) -> str | None:
     """MAV_CMD_REQUEST_MESSAGE(253): the loop-statistics STATUSTEXT, if the service has it."""
     since = time.monotonic()
     ack = gcs.command(mav.MAV_CMD_REQUEST_MESSAGE, LOOP_STATS_MSG_ID, tries=1)
@@ -1375,12 +1146,12 @@ def soak(
     checks = Checks()
     period_ms = round(1000 / rate_hz)
     warm = warmup_ticks if warmup_ticks is not None else min(100_000, max(2_000, ticks // 10))
-    with Rig() as rig:
+    with trial_harness() as rig:
         _sim, port = start_sim(rig, "--lockstep", "--start", START, "--odom-rate", str(rate_hz))
         svc, gport = start_service(
             rig, port, "--clock", "vehicle", "--rate-hz", str(rate_hz), "--no-state"
         )
-        gcs = Gcs(gport)
+        gcs = trial_gcs(gport)
         rig.stack.callback(gcs.close)
         gcs.wait_service()
         if not (_prepare_drive(gcs, sima(), checks) and _start_auto(gcs, checks)):
@@ -1403,7 +1174,7 @@ def soak(
             seen = len(gcs.texts)
             if done:
                 runs += done
-                gcs.set_mode(MODE_AUTO)  # again, from way-point 1
+                gcs.set_mode(modes.AUTO)  # again, from way-point 1
             if m is None:
                 if svc.poll() is not None:
                     break
@@ -1466,7 +1237,7 @@ def soak(
             )
         # The service's own tick-time statistics: the STATUSTEXT on request if it has one,
         # else its 10 s log line.
-        reports = [s for line in rig.log_text(svc).splitlines() if (s := parse_loop_stats(line))]
+        reports = [s for line in rig.output(svc).splitlines() if (s := parse_loop_stats(line))]
         s1 = parse_loop_stats(stats_start or "")
         s2 = parse_loop_stats(stats_end or "")
         source = "STATUSTEXT"

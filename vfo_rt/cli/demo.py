@@ -3,18 +3,14 @@
 `vfo-sim` and `vfo-rt run` talk real MAVLink over TCP; this process then does over UDP what an
 operator's ground station would (parameters, mission upload, arm, AUTO), prints the service's
 progress, and compares the run with the paper's Tables 1-4 where the mission is one of its.
-Children are always stopped: on success, on errors, on Ctrl-C and on SIGTERM.
+Children (vfo_rt.testing.Harness) are always stopped: on success, on errors, on Ctrl-C and on SIGTERM.
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
-import os
 import re
 import signal
-import socket
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -27,13 +23,22 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.planner import Plan
 from vfo_rt.io.affinity import lockstep_cpu
+from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mission.files import read_mission_file, resolve_mission
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import RouteError, RouteSettings, build_route
+from vfo_rt.testing import (
+    LISTENING_TCP,
+    SERVICE,
+    GcsError,
+    GroundStation,
+    Harness,
+    HarnessError,
+    free_port,
+)
 
-MODE_HOLD, MODE_AUTO = 4, 10
-SVC = (1, 1)  # the service's system / component id toward ground stations
+SVC = SERVICE  # the service's system / component id toward ground stations
 # The paper's Section 6 (Tables 1-4): tau_i by way-point index, tau_N, theta_t1..theta_tN.
 PAPER: dict[str, dict[str, Any]] = {
     "sima": {"name": "SimA", "tau": {2: 12.9, 3: 16.4, 4: 19.4}, "tau_n": 39.6,
@@ -43,7 +48,6 @@ PAPER: dict[str, dict[str, Any]] = {
 }
 _REACHED = re.compile(r"Reached waypoint #(\d+) at ([-\d.]+) s")
 _COMPLETE = re.compile(r"Mission complete: tau_N ([-\d.]+) s")
-STOP_GRACE_S = 5.0  # SIGTERM, then SIGKILL after this long
 
 
 class DemoError(RuntimeError):
@@ -130,75 +134,6 @@ def load_mission(name: str) -> Mission:
 # --- processes -------------------------------------------------------------------------------
 
 
-def _die_with_parent() -> None:
-    # Linux: children get SIGTERM if the demo itself is SIGKILLed, so none outlive it.
-    try:
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Children:
-    """The demo's child processes; stop() ends them all (SIGTERM, then SIGKILL)."""
-
-    def __init__(self) -> None:
-        self.procs: list[tuple[str, subprocess.Popen, Any]] = []
-
-    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
-        logf = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        kw: dict[str, Any] = {"preexec_fn": _die_with_parent} if sys.platform == "linux" else {}
-        try:
-            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=logf,
-                                 stderr=subprocess.STDOUT, env=env, **kw)
-        except OSError:
-            logf.close()
-            raise
-        self.procs.append((name, p, logf))
-        return p
-
-    def check_alive(self) -> None:
-        for name, p, logf in self.procs:
-            if p.poll() is not None:
-                raise DemoError(f"{name} exited with status {p.returncode}; see {logf.name}")
-
-    def stop(self) -> None:
-        # Newest first: the service before the sim, so it doesn't report a lost firmware link.
-        for _name, p, _f in reversed(self.procs):
-            if p.poll() is None:
-                p.terminate()
-        deadline = time.monotonic() + STOP_GRACE_S
-        for _name, p, _f in reversed(self.procs):
-            try:
-                p.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        for _name, _p, f in self.procs:
-            f.close()
-        self.procs.clear()
-
-
-def wait_for_line(log_path: Path, pattern: re.Pattern[str], proc: subprocess.Popen,
-                  timeout_s: float) -> re.Match[str]:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        text = log_path.read_text(errors="replace") if log_path.exists() else ""
-        m = pattern.search(text)
-        if m:
-            return m
-        if proc.poll() is not None:
-            raise DemoError(f"{proc.args[2]} exited ({proc.returncode}): {text.strip()[-400:]}")
-        time.sleep(0.02)
-    raise DemoError(f"no {pattern.pattern!r} in {log_path} after {timeout_s:g} s")
-
-
 def sim_argv(cfg: DemoConfig, m: Mission) -> list[str]:
     th, x, y = m.start
     argv = [cfg.python, "-m", "firmware_sim", "--tcp", "127.0.0.1:0", f"--start={th},{x},{y}",
@@ -238,73 +173,15 @@ def service_argv(cfg: DemoConfig, sim_port: int, gcs_port: int) -> list[str]:
 # --- the ground station ----------------------------------------------------------------------
 
 
-class GroundStation:
-    """A pymavlink connection acting as operator: heartbeats at 1 Hz from every wait, so the
-    service always knows us, and bounded request/answer exchanges."""
+def ground_station(port: int, children: Harness) -> GroundStation:
+    """The operator: heartbeats at 1 Hz from every wait, hears only the service, and a dead
+    child ends any wait (HarnessError) rather than its timeout."""
+    return GroundStation(port, 255, 190, heartbeat_period_s=1.0, only_from=SVC, harness=children,
+                         poll_s=0.1, command_timeout_s=1.0, param_timeout_s=1.0, param_tries=3)
 
-    def __init__(self, url: str, children: Children) -> None:
-        from vfo_rt.cli.mission_client import connect
 
-        self.conn = connect(url, source_system=255, source_component=190)
-        self.children = children
-        self._next_beat = 0.0
-        self._next_check = 0.0
-        self.on_message: Callable[[Any], None] | None = None
-
-    def close(self) -> None:
-        self.conn.close()
-
-    def beat(self) -> None:
-        now = time.monotonic()
-        if now >= self._next_beat:
-            self._next_beat = now + 1.0
-            self.conn.mav.send(mav.MAVLink_heartbeat_message(
-                mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
-
-    def recv(self, timeout_s: float) -> Any | None:
-        """Next message from the service within timeout_s (None on timeout); everything seen
-        goes through on_message first."""
-        deadline = time.monotonic() + timeout_s
-        while (now := time.monotonic()) < deadline:
-            self.beat()
-            if now >= self._next_check:  # a dead child must end the wait, not the timeout
-                self._next_check = now + 0.5
-                self.children.check_alive()
-            m = self.conn.recv_match(blocking=True, timeout=min(0.1, deadline - now))
-            if m is None:
-                continue
-            if m.get_type() == "BAD_DATA" or (m.get_srcSystem(), m.get_srcComponent()) != SVC:
-                continue
-            if self.on_message is not None:
-                self.on_message(m)
-            return m
-        return None
-
-    def wait(self, pred: Callable[[Any], bool], timeout_s: float) -> Any | None:
-        deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            m = self.recv(left)
-            if m is not None and pred(m):
-                return m
-        return None
-
-    def set_param(self, name: str, value: float, ptype: int, tries: int = 3) -> None:
-        for _ in range(tries):
-            self.conn.mav.send(mav.MAVLink_param_set_message(*SVC, name.encode(), value, ptype))
-            ans = self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 1.0)
-            if ans is not None:
-                if abs(ans.param_value - value) > 1e-6:
-                    raise DemoError(f"{name} refused: still {ans.param_value:g}")
-                return
-        raise DemoError(f"no PARAM_VALUE for {name} after {tries} tries")
-
-    def command(self, cmd: int, *params: float, timeout_s: float = 1.0) -> int | None:
-        """COMMAND_LONG -> its MAV_RESULT, None without an answer. A refusal's reason comes as
-        a STATUSTEXT, which on_message shows."""
-        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        self.conn.mav.send(mav.MAVLink_command_long_message(*SVC, cmd, 0, *p))
-        ack = self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s)
-        return None if ack is None else int(ack.result)
+def _result(ack: Any) -> int | None:
+    return None if ack is None else int(ack.result)
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -347,7 +224,7 @@ def final_pose(gcs: GroundStation, timeout_s: float = 1.0) -> tuple[float, float
             got[m.get_type()] = m
         return len(got) == 2
 
-    if gcs.wait(both, timeout_s) is None:
+    if gcs.recv(None, timeout_s, both) is None:
         return None
     return float(got["ATTITUDE"].yaw), float(got["LOCAL_POSITION_NED"].x), \
         float(got["LOCAL_POSITION_NED"].y)
@@ -377,33 +254,35 @@ def drive(gcs: GroundStation, m: Mission, cfg: DemoConfig, log: RunLog,
             log.reached_msgs.append(int(msg.seq))
 
     gcs.on_message = on_message
-    if gcs.wait(lambda msg: msg.get_type() == "HEARTBEAT", 20.0) is None:
+    if gcs.recv(["HEARTBEAT"], 20.0) is None:
         raise DemoError("no HEARTBEAT from the service within 20 s; see service.log")
     say("service is up")
     profile = cfg.profile or ("paper" if m.key in PAPER else "decel")
-    gcs.set_param("VFO_PROFILE", 0.0 if profile == "paper" else 1.0, mav.MAV_PARAM_TYPE_INT8)
+    try:
+        gcs.ensure_param("VFO_PROFILE", 0.0 if profile == "paper" else 1.0,
+                         mav.MAV_PARAM_TYPE_INT8)
+    except GcsError as exc:
+        raise DemoError(str(exc)) from None
     say(f"VFO_PROFILE = {profile}")
 
-    from vfo_rt.cli.mission_client import MissionTransferError, upload
+    from vfo_rt.cli.mission_client import MissionTransferError
 
     try:
-        upload(gcs.conn, m.items, target_system=SVC[0], target_component=SVC[1],
-               progress=lambda _i, _n: gcs.beat())
+        gcs.upload(m.items)
     except MissionTransferError as exc:
         raise DemoError(f"mission upload failed: {exc}") from None
     say(f"mission uploaded: {len(m.items)} items, {m.plan.n} way-points")
 
     deadline = time.monotonic() + 15.0  # arming is refused until the service has odometry
     while True:
-        res = gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        res = _result(gcs.arm())
         if res == mav.MAV_RESULT_ACCEPTED:
             break
         if time.monotonic() > deadline:
             raise DemoError(f"arming refused (result {res}): {_last_text(log)}")
-        gcs.recv(0.3)
+        gcs.recv(None, 0.3)
     say("armed")
-    res = gcs.command(mav.MAV_CMD_DO_SET_MODE, float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-                      float(MODE_AUTO))
+    res = _result(gcs.set_mode(modes.AUTO))
     if res != mav.MAV_RESULT_ACCEPTED:
         raise DemoError(f"mode AUTO refused (result {res}): {_last_text(log)}")
     log.auto_wall_s = time.monotonic()
@@ -415,17 +294,17 @@ def drive(gcs: GroundStation, m: Mission, cfg: DemoConfig, log: RunLog,
         left = end - time.monotonic()
         if left <= 0:
             raise DemoError(f"mission not complete after {end - log.auto_wall_s:.0f} s wall")
-        msg = gcs.recv(left)
+        msg = gcs.recv(None, left)
         if msg is not None and msg.get_type() == "HEARTBEAT":
-            if msg.custom_mode == MODE_AUTO:
+            if msg.custom_mode == modes.AUTO:
                 saw_auto = True
-            elif msg.custom_mode == MODE_HOLD and saw_auto:
+            elif msg.custom_mode == modes.HOLD and saw_auto:
                 log.ended_in_hold = True
                 break
     log.done_wall_s = time.monotonic()
     if log.complete:
         log.final_pose = final_pose(gcs)
-    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, timeout_s=0.5)
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, timeout=0.5)
 
 
 # --- the report ------------------------------------------------------------------------------
@@ -528,23 +407,23 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
     say(f"demo: mission {cfg.mission} ({m.plan.n} way-points), start pose theta "
         f"{m.start[0]:g}, x {m.start[1]:g}, y {m.start[2]:g}; {cfg.rate_hz:g} Hz, {clock}; "
         f"output in {out}")
-    children = Children()
+    children = Harness(log_dir=out, die_with_parent=True)
     gcs: GroundStation | None = None
     log = RunLog()
     t0 = time.monotonic()
     try:
         with _sigterm_as_interrupt():
-            sim = children.start("vfo-sim", sim_argv(cfg, m), out / "sim.log")
-            port = int(wait_for_line(out / "sim.log",
-                                     re.compile(r"listening on tcp:127\.0\.0\.1:(\d+)"),
-                                     sim, 15.0).group(1))
-            gport = free_udp_port()
-            svc = children.start("vfo-rt run", service_argv(cfg, port, gport), out / "service.log")
+            sim = children.start(sim_argv(cfg, m), name="vfo-sim", log=out / "sim.log",
+                                 python=False)
+            port = int(children.wait_for(sim, LISTENING_TCP, 15.0).group(1))
+            gport = free_port()
+            svc = children.start(service_argv(cfg, port, gport), name="vfo-rt run",
+                                 log=out / "service.log", python=False)
             say(f"vfo-sim pid {sim.pid} on tcp:127.0.0.1:{port}; vfo-rt run pid {svc.pid}, "
                 f"ground station udp:127.0.0.1:{gport}")
-            gcs = GroundStation(f"udpout:127.0.0.1:{gport}", children)
+            gcs = ground_station(gport, children)
             drive(gcs, m, cfg, log, say)
-    except DemoError as exc:
+    except (DemoError, HarnessError) as exc:
         say(f"vfo-rt demo: {exc}")
     except KeyboardInterrupt:
         say("vfo-rt demo: interrupted; stopping vfo-sim and vfo-rt run")
@@ -552,7 +431,7 @@ def run_demo(cfg: DemoConfig, say: Callable[[str], None] = print) -> int:
     finally:
         if gcs is not None:
             gcs.close()
-        children.stop()  # also flushes the service's control log, read below
+        children.close()  # also flushes the service's control log, read below
     say(f"processes stopped ({time.monotonic() - t0:.1f} s in all)")
 
     from vfo_rt.cli.plots import load_control_log, relative_time
