@@ -11,7 +11,7 @@ from pathlib import Path
 from tools.bench import main, table
 from tools.bench_common import Row, at_most
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_table_marks_pass_and_miss() -> None:

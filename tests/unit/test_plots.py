@@ -9,9 +9,9 @@ import math
 from pathlib import Path
 
 import pytest
-from paper import paper_plan, start_pose
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from tests.paper import paper_plan, start_pose
 from vfo_rt.cli import main, plots
 from vfo_rt.core.controller import LIMIT_NAMES, ControllerConfig, Limits
 from vfo_rt.core.simulation import TRACE_KEYS, simulate
