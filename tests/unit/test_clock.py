@@ -1,14 +1,13 @@
-"""Clocks, the deadline grid and loop statistics. Pure arithmetic except the WallClock checks,
-which only assert "not early" (never an upper bound that a busy CI machine could break)."""
+"""Clocks, the deadline grid and loop statistics, as pure arithmetic (the WallClock against
+real time: tests/e2e/test_clock_wall.py)."""
 
 from __future__ import annotations
 
 import random
-import socket
 
 import pytest
 
-from vfo_rt.io.clock import Deadlines, LoopStats, SimClock, WallClock
+from vfo_rt.io.clock import Deadlines, LoopStats, SimClock
 
 
 def test_sim_clock_moves_only_when_told() -> None:
@@ -113,35 +112,6 @@ def test_loop_stats_line_and_deadlines() -> None:
     assert line.startswith("loop 100 Hz: err p50 0.02 ms")
     assert "tick p50 0.15 ms" in line and "overruns 1" in line
     assert st.summary()["skipped"] == dl.skipped == 4
-
-
-def test_wall_clock_sleep_until_never_returns_early() -> None:
-    c = WallClock()
-    for dt in (0.0, 0.0001, 0.001, 0.003):
-        target = c.now() + dt
-        c.sleep_until(target)
-        assert c.now() >= target
-    past = c.now() - 1.0
-    c.sleep_until(past)  # already late: returns without sleeping
-    assert c.now() >= past
-
-
-def test_wall_clock_wait_readable() -> None:
-    c = WallClock()
-    a, b = socket.socketpair()
-    try:
-        target = c.now() + 0.003
-        assert c.wait_readable([a.fileno()], target) == []  # nothing came: waits the full time
-        assert c.now() >= target
-        b.send(b"x")
-        far = c.now() + 5.0
-        assert c.wait_readable([a.fileno()], far) == [a.fileno()]  # returns early with the fd
-        assert c.now() < far
-        target = c.now() + 0.001
-        assert c.wait_readable([], target) == [] and c.now() >= target
-    finally:
-        a.close()
-        b.close()
 
 
 def test_overruns_are_logged_with_when_and_how_late() -> None:
