@@ -8,7 +8,7 @@ parameters lost after a restart, a second ground station's upload taken mid-tran
 
     python -m tools.reliability [--trials N] [--only NAME,..] [--soak-ticks N]
 
-prints one table. The scenario functions take small sizes for tests/test_reliability.py.
+prints one table. The scenario functions take small sizes for tests/e2e/test_reliability.py.
 Every wait is bounded, every process, socket and thread is closed on the way out.
 """
 
