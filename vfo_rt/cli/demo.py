@@ -3,7 +3,8 @@
 `vfo-sim` and `vfo-rt run` talk real MAVLink over TCP; this process then does over UDP what an
 operator's ground station would (parameters, mission upload, arm, AUTO), prints the service's
 progress, and compares the run with the paper's Tables 1-4 where the mission is one of its.
-Children (vfo_rt.testing.Harness) are always stopped: on success, on errors, on Ctrl-C and on SIGTERM.
+Children (a vfo_rt.testing.Harness) are always stopped: on success, on errors, on Ctrl-C and
+on SIGTERM.
 """
 
 from __future__ import annotations
