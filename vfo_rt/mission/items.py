@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -66,7 +67,7 @@ def _scaled_int(value: float, scale: float) -> int:
     return max(-(2**31), min(2**31 - 1, v))
 
 
-def from_mavlink(msg) -> MissionItem:
+def from_mavlink(msg: Any) -> MissionItem:
     """MISSION_ITEM_INT or MISSION_ITEM (pymavlink message) -> MissionItem."""
     frame = int(msg.frame)
     if msg.get_type() == "MISSION_ITEM_INT":
@@ -91,7 +92,7 @@ def from_mavlink(msg) -> MissionItem:
     )
 
 
-def to_mission_item_int(item: MissionItem, target_system: int, target_component: int):
+def to_mission_item_int(item: MissionItem, target_system: int, target_component: int) -> Any:
     """MissionItem -> pymavlink MISSION_ITEM_INT message object (not yet packed)."""
     s = _xy_scale(item.frame)
     return mav.MAVLink_mission_item_int_message(
@@ -113,7 +114,7 @@ def to_mission_item_int(item: MissionItem, target_system: int, target_component:
     )
 
 
-def to_mission_item(item: MissionItem, target_system: int, target_component: int):
+def to_mission_item(item: MissionItem, target_system: int, target_component: int) -> Any:
     """MissionItem -> legacy float MISSION_ITEM message object."""
     return mav.MAVLink_mission_item_message(
         target_system,
