@@ -49,6 +49,18 @@ def _hostport(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Shows every option's default; none where there is none to show (unset, off flags)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        d = action.default
+        if d is None or isinstance(d, bool) or d is argparse.SUPPRESS or not action.help:
+            return action.help
+        if isinstance(d, tuple):  # as it is typed: comma-separated
+            return f"{action.help} (default: {','.join(f'{v:.10g}' for v in d)})"
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="vfo-sim",
@@ -56,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(GUIDED velocity + yaw-rate setpoints).",
         epilog=__doc__.split("\n\n", 1)[1]
         + "\nNegative values need the '=' form, e.g. --start=-1.57,0,0.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     io = ap.add_argument_group(f"links (default: --tcp {DEFAULT_TCP} when none is given)")
     io.add_argument(
@@ -81,14 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="send UDP to this address (repeatable)",
     )
     io.add_argument("--serial", metavar="DEVICE", help="serial device, e.g. /dev/pts/3")
-    io.add_argument("--baud", type=int, default=115200)
-    io.add_argument("--sysid", type=int, default=1)
-    io.add_argument("--compid", type=int, default=1)
+    io.add_argument("--baud", type=int, default=115200, help="serial baud rate")
+    io.add_argument("--sysid", type=int, default=1, help="MAVLink system id")
+    io.add_argument("--compid", type=int, default=1, help="MAVLink component id")
 
     pl = ap.add_argument_group("plant")
-    pl.add_argument("--plant", choices=("ideal", "diffdrive"), default="ideal")
-    pl.add_argument("--track-width", type=float, default=0.5, metavar="M")
-    pl.add_argument("--wheel-radius", type=float, default=0.1, metavar="M")
+    pl.add_argument("--plant", choices=("ideal", "diffdrive"), default="ideal",
+                    help="ideal unicycle, or a differential drive with wheel limits")
+    pl.add_argument("--track-width", type=float, default=0.5, metavar="M",
+                    help="diffdrive: distance between the wheels")
+    pl.add_argument("--wheel-radius", type=float, default=0.1, metavar="M",
+                    help="diffdrive: wheel radius")
     pl.add_argument(
         "--wheel-max", type=float, default=20.0, metavar="RAD/S", help="max wheel angular speed"
     )
@@ -139,10 +154,11 @@ def build_parser() -> argparse.ArgumentParser:
     od.add_argument("--noise-yaw", type=float, default=0.0, metavar="RAD", help="yaw std")
     od.add_argument("--odom-delay", type=int, default=0, metavar="N", help="delay in samples")
     od.add_argument("--odom-drop", type=float, default=0.0, metavar="P", help="drop probability")
-    od.add_argument("--seed", type=int, default=0)
+    od.add_argument("--seed", type=int, default=0, help="random seed of noise and drops")
 
     ck = ap.add_argument_group("clock and vehicle")
-    ck.add_argument("--speedup", type=float, default=1.0, metavar="K")
+    ck.add_argument("--speedup", type=float, default=1.0, metavar="K",
+                    help="run K times faster than real time")
     ck.add_argument(
         "--lockstep",
         action="store_true",

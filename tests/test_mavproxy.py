@@ -85,7 +85,7 @@ def test_mavproxy_flies_a_mission(tmp_path):
         con = Console(mp)
         con.expect("Detected vehicle 1:1", 30)
         # MAVProxy tries MAVFTP first; the refusal makes it fall back to the parameter protocol
-        con.expect("Received 17 parameters", 30)
+        con.expect("Received 18 parameters", 30)
         con.send(f"wp load {mission}")
         con.expect("Sent all 6 waypoints", 15)
         con.expect("ACCEPTED", 10)

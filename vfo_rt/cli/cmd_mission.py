@@ -1,6 +1,7 @@
 """`vfo-rt mission upload|download|clear`: a minimal ground station for the mission protocol.
 
-Exit status: 0 done, 1 no vehicle / transfer failed, 2 bad mission file (nothing was sent).
+Exit status: 0 done, 1 no vehicle / transfer failed, 2 bad mission file or a mission the
+vehicle would refuse (nothing was sent).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from vfo_rt.cli import mission_client
+from vfo_rt.cli import mission_check, mission_client
 from vfo_rt.mission.files import (
     MissionFileError,
     format_wpl,
@@ -70,6 +71,16 @@ def cmd_upload(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
+    if not args.no_check:
+        # The service's own check, with its limit and origin: refuse before sending anything.
+        max_dist_m, origin = mission_check.ask_vehicle(
+            conn, args.target_system, args.target_component)
+        refused = mission_check.refusal(items, max_dist_m, origin)
+        if refused is not None:
+            conn.close()
+            _error(f"{args.file}: {refused.refusal} "
+                   f"({mission_client.result_name(refused.result)}); nothing sent")
+            return 2
     said = _transfer(conn, mission_client.upload, items, progress=_progress("uploading"),
                      said_wait_s=0.3, **_target(args))
     if said is _FAILED:
@@ -98,6 +109,11 @@ def cmd_download(args: argparse.Namespace) -> int:
     conn = _connect(args)
     if conn is None:
         return 1
+    speed_mps = None
+    if args.file is not None and str(args.file).lower().endswith(".plan"):
+        # The cruise speed a mission without DO_CHANGE_SPEED drives at, for the .plan.
+        speed_mps = mission_check.read_param(
+            conn, args.target_system, args.target_component, "WP_SPEED")
     items = _transfer(conn, mission_client.download, progress=_progress("downloading"),
                       **_target(args))
     if items is _FAILED:
@@ -106,7 +122,7 @@ def cmd_download(args: argparse.Namespace) -> int:
         sys.stdout.write(format_wpl(items))
         return 0
     try:
-        write_mission_file(args.file, items)
+        write_mission_file(args.file, items, speed_mps)
     except (OSError, MissionFileError) as exc:
         _error(str(exc))
         return 1
@@ -156,6 +172,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     up = msub.add_parser("upload", help="send a .waypoints / .plan file to the vehicle")
     up.add_argument("file", metavar="FILE", help="mission file, or a built-in name (simA, simB)")
+    up.add_argument("--no-check", action="store_true",
+                    help="send without checking the mission first as the vfo-rt service does "
+                         "(e.g. to a vehicle that is not vfo-rt)")
     _link_options(up)
     up.set_defaults(func=cmd_upload)
 

@@ -12,7 +12,14 @@ from vfo_rt.core.controller import LIMIT_NAMES, PROFILES, ControllerConfig, Limi
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.simulation import simulate
 from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
-from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
+from vfo_rt.mission.route import (
+    CMD_WAYPOINT,
+    MAX_DIST_DEFAULT_M,
+    Route,
+    RouteError,
+    RouteSettings,
+    build_route,
+)
 
 PAPER_MISSIONS = ("sima", "simb")
 
@@ -36,6 +43,9 @@ def add_method_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--u2", type=float, default=0.4, help="cruise speed U2, m/s (0.4)")
     g.add_argument("--eps", type=float, default=0.1,
                    help="acceptance radius where a way-point's param2 is 0, m (0.1)")
+    g.add_argument("--max-dist", type=float, default=MAX_DIST_DEFAULT_M,
+                   help="refuse way-points farther than this from home, m, as the service's "
+                        f"VFO_MAX_DIST does ({MAX_DIST_DEFAULT_M:g})")
     g.add_argument("--start", type=_pose, default=None, metavar="THETA,X,Y",
                    help="start pose (rad, m, m); default: the home row's position, heading 0")
 
@@ -46,14 +56,28 @@ def add_drive_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--profile", choices=PROFILES, default=None,
                    help="speed profile: paper = eq. (45), decel = deceleration-limited last "
                         "segment (default: paper for the built-in simA/simB, decel otherwise)")
-    g.add_argument("--a-dec", type=float, default=0.5, help="deceleration of 'decel', m/s^2")
+    g.add_argument("--a-dec", type=float, default=0.5, help="deceleration of 'decel', m/s^2 (0.5)")
     g.add_argument("--yaw-tol", type=float, default=1e-3,
                    help="final orientation error that completes the mission, rad (1e-3)")
     g.add_argument("--wmax", type=float, default=0.0, help="yaw-rate limit, rad/s (0 = off)")
     g.add_argument("--vmax", type=float, default=0.0, help="speed limit, m/s (0 = off)")
     g.add_argument("--track-width", type=float, default=0.0, help="track width, m (0 = off)")
     g.add_argument("--wheel-max", type=float, default=0.0, help="max wheel speed, m/s (0 = off)")
-    g.add_argument("--t-max", type=float, default=600.0, help="give up after this long, s")
+    g.add_argument("--t-max", type=float, default=600.0, help="give up after this long, s (600)")
+
+
+def add_axes_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--axes", choices=("auto", "paper", "north-up"), default="auto",
+                   help="path plot axes: paper = x (north) to the right, y (east) up, as the "
+                        "paper draws its figures; north-up = a map, east to the right; auto "
+                        "(default) = north-up for a mission in a global frame, else paper")
+
+
+def north_up(axes: str, route: Route) -> bool:
+    """Draw north-up? For --axes auto: when the mission's way-points are latitude/longitude."""
+    if axes != "auto":
+        return axes == "north-up"
+    return any(it.is_global and it.command == CMD_WAYPOINT for it in route.items[1:])
 
 
 def load_route(args: argparse.Namespace) -> tuple[Route, tuple[float, float, float]]:
@@ -64,7 +88,8 @@ def load_route(args: argparse.Namespace) -> tuple[Route, tuple[float, float, flo
     if start is None:
         home = items[0] if items else None
         start = (0.0, home.x, home.y) if home is not None and not home.is_global else (0.0, 0.0, 0.0)
-    settings = RouteSettings(kp=args.kp, eta=args.eta, u2_mps=args.u2, eps_m=args.eps)
+    settings = RouteSettings(kp=args.kp, eta=args.eta, u2_mps=args.u2, eps_m=args.eps,
+                             max_dist_m=args.max_dist)
     route = build_route(items, settings, start_xy=(start[1], start[2]))
     if route.plan is None:
         raise RouteError(None, 0, "the mission has no way-points")
@@ -80,11 +105,18 @@ def _fail(msg: str) -> int:
     return 2
 
 
+def _fail_load(args: argparse.Namespace, exc: Exception) -> int:
+    # A mission refusal in the words the service and `vfo-rt mission upload` use.
+    if isinstance(exc, RouteError):
+        return _fail(f"{args.mission}: {exc.refusal}")
+    return _fail(str(exc))
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     try:
         route, _start = load_route(args)
     except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
-        return _fail(str(exc))
+        return _fail_load(args, exc)
     p = route.plan
     assert p is not None
     rows = []
@@ -111,7 +143,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if getattr(args, "plot", None):
         from vfo_rt.cli.plots import plot_plan
 
-        plot_plan(p, args.plot)
+        plot_plan(p, args.plot, north_up=north_up(args.axes, route))
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
@@ -127,7 +159,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             limits=Limits(args.wmax, args.vmax, args.track_width, args.wheel_max),
         )
     except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
-        return _fail(str(exc))
+        return _fail_load(args, exc)
     if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
         return _fail(f"--rate must be in [1, 10000] Hz, got {args.rate}")
     p = route.plan
@@ -168,27 +200,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if getattr(args, "plot", None):
         from vfo_rt.cli.plots import plot_run
 
-        plot_run(p, res.trace, args.plot, limit_names=LIMIT_NAMES)
+        plot_run(p, res.trace, args.plot, limit_names=LIMIT_NAMES,
+                 north_up=north_up(args.axes, route))
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0 if res.complete else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="plan a mission's way-point orientations (S0-S7)",
-                       description="Plan the way-point orientations of a QGC WPL 110 mission "
-                                   "in a local NED frame (or a built-in: simA, simB).")
-    p.add_argument("mission", help="mission file, or simA / simB")
+                       description="Plan the way-point orientations of a mission: a QGC WPL "
+                                   "110 or QGroundControl .plan file (local NED or global "
+                                   "frames; global way-points about the home row), or a "
+                                   "built-in: simA, simB. The mission is checked as the "
+                                   "service checks an upload.")
+    p.add_argument("mission", help="mission file (.waypoints or .plan), or simA / simB")
     add_method_options(p)
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plot", metavar="PNG", help="also draw the plan (needs matplotlib)")
+    add_axes_option(p)
     p.set_defaults(func=cmd_plan)
 
     s = sub.add_parser("simulate", help="drive a mission offline (no MAVLink)",
                        description="Closed loop of the discrete controller and an exact "
                                    "unicycle, no MAVLink. Exit 0 when the mission completes.")
-    s.add_argument("mission", help="mission file, or simA / simB")
+    s.add_argument("mission", help="mission file (.waypoints or .plan), or simA / simB")
     add_method_options(s)
     add_drive_options(s)
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--plot", metavar="PNG", help="draw path and time plots (needs matplotlib)")
+    add_axes_option(s)
     s.set_defaults(func=cmd_simulate)

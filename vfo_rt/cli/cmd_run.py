@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from vfo_rt.io.lock import StateDirLock
     from vfo_rt.service.service import Service
 
 
@@ -37,8 +38,11 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "per odometry sample at the firmware's time (for --speedup/--lockstep)")
     p.add_argument("--state-dir", type=Path, default=None,
                    help="where mission and parameters persist (default $XDG_STATE_HOME/vfo-rt, "
-                        "else ~/.local/state/vfo-rt)")
-    p.add_argument("--no-state", action="store_true", help="persist nothing")
+                        "else ~/.local/state/vfo-rt); one vfo-rt run per state directory: a "
+                        "second one on the same directory refuses to start")
+    p.add_argument("--no-state", action="store_true",
+                   help="persist nothing; this also takes no state-directory lock, so nothing "
+                        "stops a second controller on the same rover")
     p.add_argument("--control-log", type=Path, default=None,
                    help="write per-tick controller internals as JSON lines")
     p.add_argument("--tlog", type=Path, default=None, help="record a MAVProxy-style .tlog")
@@ -105,9 +109,37 @@ def build_service(args: argparse.Namespace) -> Service:
     return svc
 
 
+def _lock_state(args: argparse.Namespace) -> StateDirLock | None:
+    """The state directory's lock (None with --no-state); raises StateDirBusy or OSError."""
+    from vfo_rt.io.lock import StateDirLock
+
+    if args.no_state:
+        return None
+    return StateDirLock(args.state_dir or _default_state_dir()).acquire()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    from vfo_rt.io.lock import StateDirBusy
+
+    try:
+        lock = _lock_state(args)  # first: a second controller must not open any link
+    except StateDirBusy as exc:
+        print(f"vfo-rt run: {exc}; one controller per rover: stop that one, or give this one "
+              "another --state-dir", file=sys.stderr)
+        return 3
+    except OSError as exc:
+        print(f"vfo-rt run: cannot lock the state directory: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return _run_locked(args)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_locked(args: argparse.Namespace) -> int:
     try:
         if getattr(args, "cpus", None):
             from vfo_rt.io.affinity import parse_cpu_list, pin_process
@@ -148,6 +180,7 @@ def _go_realtime(prio: int) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the control service",
                        description="The fixed-rate VFO controller between a rover's firmware "
-                                   "and ground stations.")
+                                   "and ground stations. Exit status: 0 stopped, 2 bad option "
+                                   "or link, 3 state directory in use by another vfo-rt run.")
     add_run_options(p)
     p.set_defaults(func=cmd_run)

@@ -459,14 +459,23 @@ def report(m: Mission, log: RunLog, trace: dict[str, list], say: Callable[[str],
     n = plan.n
     title = paper["name"] if paper else m.key
     say("")
-    say(f"{title}: planned orientations and pass times (paper = Michalek & Kozlowski 2009)")
-    say(f"{'wp':>3} {'seq':>4} {'x_m':>7} {'y_m':>7}  {'theta_t':>8} {'paper':>7}  {'kind':7}"
-        f"  {'passed_s':>8} {'paper_s':>8}")
+    if paper:
+        say(f"{title}: planned orientations and pass times (paper = Michalek & Kozlowski 2009)")
+        say(f"{'wp':>3} {'seq':>4} {'x_m':>7} {'y_m':>7}  {'theta_t':>8} {'paper':>7}  "
+            f"{'kind':7}  {'passed_s':>8} {'paper_s':>8}")
+    else:  # a user's own mission: the paper has nothing to compare with
+        say(f"{title}: planned orientations and pass times")
+        say(f"{'wp':>3} {'seq':>4} {'x_m':>7} {'y_m':>7}  {'theta_t':>8}  {'kind':7}  "
+            f"{'passed_s':>8}")
     for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad), start=1):
-        p_th = paper["theta_t"][i - 1] if paper and i <= len(paper["theta_t"]) else None
-        p_tau = (paper["tau_n"] if i == n else paper["tau"].get(i)) if paper else None
-        say(f"{i:>3} {w.seq:>4} {w.x_m:>7.3f} {w.y_m:>7.3f}  {th:>8.3f} {_fmt(p_th):>7}  "
-            f"{'given' if i == n else 'planned':7}  {_fmt(passed.get(i)):>8} {_fmt(p_tau, '.1f'):>8}")
+        row = f"{i:>3} {w.seq:>4} {w.x_m:>7.3f} {w.y_m:>7.3f}  {th:>8.3f}"
+        kind = f"{'given' if i == n else 'planned':7}  {_fmt(passed.get(i)):>8}"
+        if paper:
+            p_th = paper["theta_t"][i - 1] if i <= len(paper["theta_t"]) else None
+            p_tau = paper["tau_n"] if i == n else paper["tau"].get(i)
+            say(f"{row} {_fmt(p_th):>7}  {kind} {_fmt(p_tau, '.1f'):>8}")
+        else:
+            say(f"{row}  {kind}")
     tau_n = log.tau_n if log.tau_n is not None else passed.get(n)
     p_tn = paper["tau_n"] if paper else None
     say(f"mission time tau_N: {_fmt(tau_n)} s" + (f" (paper {p_tn:.1f} s)" if p_tn else ""))

@@ -13,7 +13,7 @@ import csv
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -65,42 +65,58 @@ def _extent(plan: Plan | None, trace: Trace | None) -> float:
     return max(max(xs) - min(xs), max(ys) - min(ys), 1e-3)
 
 
-def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None) -> None:
+def _axes(north_up: bool) -> Callable[[float, float], tuple[float, float]]:
+    """(north, east) -> plot (horizontal, vertical): the paper's x right, y up, or north-up
+    (east right) as a map of a global mission is read."""
+    return (lambda n, e: (e, n)) if north_up else (lambda n, e: (n, e))
+
+
+def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None, north_up: bool = False) -> None:
     """Way-points, straight segments and the orientations theta_ti (planned vs given)."""
     L = arrow_m if arrow_m is not None else 0.08 * _extent(plan, None)
-    pts = [(w.x_m, w.y_m) for w in plan.waypoints]
+    xy = _axes(north_up)
+    pts = [xy(w.x_m, w.y_m) for w in plan.waypoints]
     if plan.start_xy is not None:
-        pts.insert(0, plan.start_xy)
-        ax.plot(*plan.start_xy, "ks", ms=6, mfc="none", label="start")
+        pts.insert(0, xy(*plan.start_xy))
+        ax.plot(*pts[0], "ks", ms=6, mfc="none", label="start")
     ax.plot([p[0] for p in pts], [p[1] for p in pts], ":", color="0.5", lw=1.0,
             label="straight segments")
     n = plan.n
     for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad), start=1):
         given = i == n  # only theta_tN comes from the user; S0-S7 plan the others
-        ax.plot([w.x_m, w.x_m + L * math.cos(th)], [w.y_m, w.y_m + L * math.sin(th)],
+        (h0, v0), (h1, v1) = xy(w.x_m, w.y_m), xy(w.x_m + L * math.cos(th), w.y_m + L * math.sin(th))
+        ax.plot([h0, h1], [v0, v1],
                 "-", color="tab:blue" if given else "tab:red", lw=2.5 if given else 1.8,
                 label=("given $\\theta_{tN}$" if given else "planned $\\theta_{ti}$")
                 if i in (1, n) else None)
-        ax.plot(w.x_m, w.y_m, "o", ms=5, mfc="white", mec="k", zorder=3)
-        ax.annotate(str(i), (w.x_m, w.y_m), textcoords="offset points", xytext=(5, -11),
+        ax.plot(h0, v0, "o", ms=5, mfc="white", mec="k", zorder=3)
+        ax.annotate(str(i), (h0, v0), textcoords="offset points", xytext=(5, -11),
                     fontsize=8)
 
 
-def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None) -> None:
+def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None, north_up: bool = False) -> None:
+    xy = _axes(north_up)
     if trace and trace.get("x"):
-        xs, ys = trace["x"], trace["y"]
-        ax.plot(xs, ys, "-", color="k", lw=1.2, label="path")
+        hs, vs = zip(*(xy(x, y) for x, y in zip(trace["x"], trace["y"], strict=True)))
+        ax.plot(hs, vs, "-", color="k", lw=1.2, label="path")
         th = trace.get("theta")
         if th:  # a few heading marks along the path, like the robot sketches of Figs. 4-5
             L = 0.05 * _extent(plan, trace)
+            xs, ys = trace["x"], trace["y"]
             step = max(1, len(xs) // 25)
             for k in range(0, len(xs), step):
-                ax.plot([xs[k], xs[k] + L * math.cos(th[k])], [ys[k], ys[k] + L * math.sin(th[k])],
+                (h0, v0) = xy(xs[k], ys[k])
+                (h1, v1) = xy(xs[k] + L * math.cos(th[k]), ys[k] + L * math.sin(th[k]))
+                ax.plot([h0, h1], [v0, v1],
                         "-", color="tab:green", lw=0.8, label="heading" if k == 0 else None)
     if plan is not None:
-        draw_plan(ax, plan)
-    ax.set_xlabel("x (north) [m]")
-    ax.set_ylabel("y (east) [m]")
+        draw_plan(ax, plan, north_up=north_up)
+    if north_up:
+        ax.set_xlabel("east [m]")
+        ax.set_ylabel("north [m]")
+    else:
+        ax.set_xlabel("x (north) [m]")
+        ax.set_ylabel("y (east) [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
@@ -223,21 +239,21 @@ def _save(fig: Any, path: str | Path) -> None:
 # --- figures ----------------------------------------------------------------------------------
 
 
-def plot_plan(plan: Plan, path: str | Path) -> None:
+def plot_plan(plan: Plan, path: str | Path, north_up: bool = False) -> None:
     """Way-points, straight segments and orientations (Figs. 4-5 without a path)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_path(ax, plan, None)
+    _draw_path(ax, plan, None, north_up)
     ax.set_title(f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={plan.eta:g}", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 
 
-def plot_path(plan: Plan | None, trace: Trace, path: str | Path) -> None:
+def plot_path(plan: Plan | None, trace: Trace, path: str | Path, north_up: bool = False) -> None:
     """The driven path over the plan (Figs. 4-5)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_path(ax, plan, trace)
+    _draw_path(ax, plan, trace, north_up)
     fig.tight_layout()
     _save(fig, path)
 
@@ -265,7 +281,7 @@ def plot_inputs(trace: Trace, path: str | Path, limit_names: Sequence[str] | Non
 
 
 def plot_run(plan: Plan | None, trace: Trace, path: str | Path,
-             limit_names: Sequence[str] | None = None) -> None:
+             limit_names: Sequence[str] | None = None, north_up: bool = False) -> None:
     """One PNG: the path on top, errors (linear, log) and inputs below. Panels whose data the
     trace lacks (e.g. no u1/u2 in a .tlog without setpoints) are left out."""
     if not trace.get("t"):
@@ -276,7 +292,7 @@ def plot_run(plan: Plan | None, trace: Trace, path: str | Path,
     rows = 1 + int(has_err) + int(has_u)
     fig = plt.figure(figsize=(11, 5.5 + 3.2 * (rows - 1)))
     gs = fig.add_gridspec(rows, 2, height_ratios=[1.7] + [1.0] * (rows - 1))
-    _draw_path(fig.add_subplot(gs[0, :]), plan, trace)
+    _draw_path(fig.add_subplot(gs[0, :]), plan, trace, north_up)
     r = 1
     if has_err:
         _draw_errors(fig.add_subplot(gs[r, 0]), fig.add_subplot(gs[r, 1]), plan, trace)
@@ -358,9 +374,11 @@ def _yaw_from_quaternion(q: Sequence[float]) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def trace_from_tlog(path: str | Path) -> Trace:
+def trace_from_tlog(path: str | Path, armed_only: bool = False) -> Trace:
     """Path (t, theta, x, y) from a .tlog; u1, u2 from the setpoints the service sent, and
-    `segment` from MISSION_ITEM_REACHED where those are in the log.
+    `segment` from MISSION_ITEM_REACHED where those are in the log. With `armed_only`, only
+    the samples logged while the vehicle's HEARTBEAT said armed (the whole log if it never
+    did): a log mostly of waiting then plots the drive.
 
     Time is the firmware's boot time (the messages' own stamps), so runs with --speedup or
     --lockstep plot against simulated time, relative to the first pose sample. ODOMETRY is used
@@ -375,8 +393,9 @@ def trace_from_tlog(path: str | Path) -> Trace:
     setp: dict[int, tuple[float, float]] = {}
     reached: list[tuple[float, int]] = []  # (wall time, seq)
     wall_of_ms: list[tuple[float, int]] = []  # (wall time, boot ms): to place the reached ones
+    armed: list[tuple[float, bool]] = []  # (wall time, the vehicle's HEARTBEAT says armed)
     types = ["ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED",
-             "MISSION_ITEM_REACHED"]
+             "MISSION_ITEM_REACHED", "HEARTBEAT"]
     try:
         while True:
             m = mlog.recv_match(type=types)
@@ -396,10 +415,15 @@ def trace_from_tlog(path: str | Path) -> Trace:
                 setp[int(m.time_boot_ms)] = (float(m.yaw_rate), float(m.vx))
             elif t == "MISSION_ITEM_REACHED":
                 reached.append((m._timestamp, int(m.seq)))
+            elif t == "HEARTBEAT" and m.type != mavutil.mavlink.MAV_TYPE_GCS:
+                flag = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+                armed.append((m._timestamp, bool(m.base_mode & flag)))
     finally:
         mlog.close()
 
     samples = sorted(odom.items()) if odom else _pair_with_attitude(lpn, att)
+    if armed_only and any(a for _, a in armed):
+        samples = _while_armed(samples, sorted(wall_of_ms), sorted(armed))
     tr: Trace = {"t": [], "theta": [], "x": [], "y": []}
     if not samples:
         return tr
@@ -415,6 +439,24 @@ def trace_from_tlog(path: str | Path) -> Trace:
     if reached:
         tr["segment"] = _segments_from_reached(samples, reached, sorted(wall_of_ms))
     return tr
+
+
+def _while_armed(samples: list[tuple[int, Any]], wall_of_ms: list[tuple[float, int]],
+                 armed: list[tuple[float, bool]]) -> list[tuple[int, Any]]:
+    """The samples logged between an armed HEARTBEAT and the next disarmed one."""
+    import bisect
+
+    wall_at: dict[int, float] = {}
+    for wall, ms in wall_of_ms:
+        wall_at.setdefault(ms, wall)
+    walls = [w for w, _ in armed]
+    out = []
+    for ms, value in samples:
+        wall = wall_at.get(ms)
+        k = -1 if wall is None else bisect.bisect_right(walls, wall) - 1
+        if k >= 0 and armed[k][1]:
+            out.append((ms, value))
+    return out
 
 
 def _pair_with_attitude(lpn: dict[int, tuple[float, float]], att: dict[int, float],

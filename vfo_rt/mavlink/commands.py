@@ -13,7 +13,8 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mavlink.types import Outgoing, Peer, is_for_us, source_of, statustext
+from vfo_rt.mavlink.types import STATUSTEXT_LEN, Outgoing, Peer, is_for_us, source_of, statustext
+from vfo_rt.mission.route import command_name
 
 ARM_FORCE_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces (dis)arming
 
@@ -62,12 +63,12 @@ class CommandServer:
         cmd = int(msg.command)
         fn = self._commands.get(cmd)
         if fn is None:
-            result, reason, extra = mav.MAV_RESULT_UNSUPPORTED, f"command {cmd} unsupported", []
+            result, reason, extra = mav.MAV_RESULT_UNSUPPORTED, f"{_name(cmd)} unsupported", []
         else:
             try:
                 result, reason, extra = fn(msg, peer)
             except (ValueError, OverflowError):  # NaN/inf/out-of-range params
-                result, reason, extra = mav.MAV_RESULT_DENIED, f"command {cmd}: bad parameter", []
+                result, reason, extra = mav.MAV_RESULT_DENIED, f"{_name(cmd)}: bad parameter", []
         out = [Outgoing(mav.MAVLink_command_ack_message(cmd, result, 0, 0, peer[0], peer[1]), peer)]
         if result != mav.MAV_RESULT_ACCEPTED:
             self.refused += 1
@@ -107,15 +108,11 @@ class CommandServer:
         r, replies = self.control.request_message(msg_id, peer)
         # An unknown id is a station's probe: the ACK's UNSUPPORTED says it, no STATUSTEXT.
         failed = r not in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_UNSUPPORTED)
-        return r, f"message {msg_id} not available yet" if failed else "", replies
+        return r, f"{_message_name(msg_id)} not available yet" if failed else "", replies
 
     def _capabilities(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, peer)
         return r, "", replies
-
-    def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
-        r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
-        return r, "" if r == mav.MAV_RESULT_ACCEPTED else "home position not known", replies
 
     def _home(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, replies = self.control.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION, peer)
@@ -140,6 +137,20 @@ class CommandServer:
         if r != mav.MAV_RESULT_ACCEPTED and why:
             out += statustext(mav.MAV_SEVERITY_WARNING, why, peer)
         return out
+
+
+def _name(cmd: int) -> str:
+    """`MAV_CMD_NAV_LOITER_TIME (19)`; without the MAV_CMD_ prefix when the full name would push
+    a refusal past one 50-char STATUSTEXT (MAVLink 1 stations see only the first chunk)."""
+    text = command_name(cmd)
+    if len(text) + len(" unsupported") > STATUSTEXT_LEN:
+        text = text.removeprefix("MAV_CMD_")
+    return text
+
+
+def _message_name(msg_id: int) -> str:
+    cls = mav.mavlink_map.get(msg_id)
+    return f"{cls.msgname} ({msg_id})" if cls is not None else f"message {msg_id}"
 
 
 def _int(v: float) -> int:

@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.mavlink.types import Outgoing, Peer, is_for_us, source_of, statustext
 from vfo_rt.mission.items import MissionItem, from_mavlink, to_mission_item, to_mission_item_int
+from vfo_rt.mission.route import rejection_text
 
 log = logging.getLogger(__name__)
 
@@ -256,14 +257,14 @@ class MissionServer:
         except MissionRejected as rej:
             result = rej.result if rej.result != mav.MAV_MISSION_ACCEPTED else mav.MAV_MISSION_ERROR
             self._finished = _Finished(up.peer, up.count, result)
-            return self._refuse(up.peer, result, f"Mission rejected: {rej.describe()}")
+            return self._refuse(up.peer, result, rejection_text(rej.describe()))
         except Exception as exc:
             # A validator bug must not take the link down; the old mission stays active.
             log.exception("mission validator failed")
             self.validator_errors += 1
             self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ERROR)
             return self._refuse(
-                up.peer, mav.MAV_MISSION_ERROR, f"Mission rejected: internal {type(exc).__name__}"
+                up.peer, mav.MAV_MISSION_ERROR, rejection_text(f"internal {type(exc).__name__}")
             )
         # Callback first: if the service fails to swap, our copy must keep matching its one.
         current = self._on_replace(list(items), plan)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt.mission.route import MAX_DIST_DEFAULT_M
+
 REAL32 = mav.MAV_PARAM_TYPE_REAL32
 INT32 = mav.MAV_PARAM_TYPE_INT32
 INT8 = mav.MAV_PARAM_TYPE_INT8
@@ -71,6 +73,16 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _p("FS_GCS_ENABLE", INT8, 0, 0, 1, "", "Ground station lost: 0 continue, 1 hold"),
     _p("FS_GCS_TIMEOUT", REAL32, 5.0, 1.0, 120.0, "s", "Ground station lost timeout"),
     _p("SYSID_THISMAV", INT32, 1, 1, 255, "", "MAVLink system id", restart=True),
+    # Last, so the indices of the older parameters stay what ground stations cached.
+    _p(
+        "VFO_MAX_DIST",
+        REAL32,
+        MAX_DIST_DEFAULT_M,
+        1.0,
+        1.0e6,
+        "m",
+        "Farthest a way-point may be from home; missions beyond are refused",
+    ),
 )
 
 CrossCheck = tuple[tuple[str, ...], Callable[[Mapping[str, Value]], str | None]]

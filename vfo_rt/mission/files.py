@@ -1,8 +1,9 @@
 """Mission files: QGC WPL 110 text and QGroundControl `.plan` JSON, to and from `MissionItem`s.
 
-The reader checks syntax only (header, field count, numbers, integer ranges, consecutive seq);
-whether a mission makes sense (NaN coordinates, unsupported commands) is the service validator's
-call, so the reader keeps exactly what the file says.
+The reader checks syntax only (header, field count, numbers, integer ranges, consecutive seq)
+and keeps exactly what the file says; whether a mission makes sense (NaN coordinates,
+unsupported commands, way-points far from home) is `vfo_rt.mission.route.check_mission`'s call,
+which every tool runs on what the reader gives, as the service runs it on an upload.
 
 Floats are written as the shortest decimal that reads back to the same double, in positional
 notation (no exponent, which some ground stations do not parse). That is lossless, unlike the
@@ -22,6 +23,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.route import CMD_SPEED, RouteSettings
 
 WPL_HEADER = "QGC WPL 110"
 _WPL_FIELDS = 12
@@ -267,10 +269,21 @@ def _json_number(value: float) -> float | None:
     return None if math.isnan(value) else value
 
 
-def format_plan(items: Iterable[MissionItem]) -> str:
+def mission_cruise_speed(items: Iterable[MissionItem], default_mps: float | None = None) -> float:
+    """The speed the mission starts driving at: its first DO_CHANGE_SPEED, else `default_mps`
+    (the vehicle's WP_SPEED), else WP_SPEED's default."""
+    for it in items:
+        if it.command == CMD_SPEED and math.isfinite(it.param2) and it.param2 > 0.0:
+            return float(it.param2)
+    return RouteSettings().u2_mps if default_mps is None else default_mps
+
+
+def format_plan(items: Iterable[MissionItem], cruise_speed_mps: float | None = None) -> str:
     """Items -> .plan JSON. Row 0 is the home: only its x/y/z survive (plannedHomePosition).
-    doJumpId = seq, so DO_JUMP param1 needs no mapping. `current` has no place in a .plan."""
+    doJumpId = seq, so DO_JUMP param1 needs no mapping. `current` has no place in a .plan.
+    cruiseSpeed is `mission_cruise_speed(items, cruise_speed_mps)`."""
     rows = list(items)
+    speed_mps = mission_cruise_speed(rows, cruise_speed_mps)
     home = rows[0] if rows else MissionItem(seq=0, frame=0, command=mav.MAV_CMD_NAV_WAYPOINT)
     plan_items = [
         {
@@ -291,10 +304,11 @@ def format_plan(items: Iterable[MissionItem]) -> str:
         "geoFence": {"circles": [], "polygons": [], "version": 2},
         "groundStation": "vfo-rt",
         "mission": {
-            # QGC uses the speeds only for time estimates; it expects the keys to exist.
-            "cruiseSpeed": 1,
+            # QGC uses the speeds only for time estimates; it expects both keys (a rover
+            # does not hover, so hoverSpeed repeats the cruise speed).
+            "cruiseSpeed": speed_mps,
             "firmwareType": _MAV_AUTOPILOT_ARDUPILOTMEGA,
-            "hoverSpeed": 1,
+            "hoverSpeed": speed_mps,
             "items": plan_items,
             "plannedHomePosition": [_json_number(v) for v in (home.x, home.y, home.z)],
             "vehicleType": _MAV_TYPE_GROUND_ROVER,
@@ -324,10 +338,16 @@ def read_mission_file(path: str | Path) -> list[MissionItem]:
     return parse_wpl(text, source)
 
 
-def write_mission_file(path: str | Path, items: Iterable[MissionItem]) -> None:
-    """Write .plan JSON for a `.plan` path, QGC WPL 110 otherwise."""
+def write_mission_file(
+    path: str | Path, items: Iterable[MissionItem], cruise_speed_mps: float | None = None
+) -> None:
+    """Write .plan JSON for a `.plan` path (cruise speed as in format_plan), QGC WPL 110
+    otherwise."""
     p = Path(path)
-    text = format_plan(items) if p.suffix.lower() == ".plan" else format_wpl(items)
+    if p.suffix.lower() == ".plan":
+        text = format_plan(items, cruise_speed_mps)
+    else:
+        text = format_wpl(items)
     p.write_text(text, encoding="utf-8")
 
 
