@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from tests.e2e import ROOT, Processes, free_port, start_sim
 from vfo_rt.core.geo import ned_to_latlon
-from vfo_rt.mission.files import parse_wpl
+from vfo_rt.mission.files import parse_wpl, read_mission_file, write_mission_file
 from vfo_rt.mission.items import MissionItem, to_mission_item, to_mission_item_int
 
 HOME = (-35.363261, 149.165230, 584.0)  # vfo-sim's default home: the local origin
@@ -55,8 +55,6 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def _items_of(path: Path) -> list[MissionItem]:
-    from vfo_rt.mission.files import read_mission_file
-
     return read_mission_file(path)
 
 
@@ -170,3 +168,59 @@ def test_nan_sent_as_mission_item_int_arrives_as_the_equator_and_is_refused(serv
             said += m.text.rstrip("\x00")
     assert said == (f"Mission rejected: item 1: way-point {equator_km:.1f} km from home, over "
                     "the 5.0 km limit (VFO_MAX_DIST)")
+
+
+def _texts_until(conn, pattern: str, timeout_s: float = 5.0) -> str:
+    """STATUSTEXTs from the vehicle, chunks joined, until one contains `pattern`."""
+    deadline = time.monotonic() + timeout_s
+    chunks: dict[int, str] = {}
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
+        if m is None or m.get_srcSystem() != 1:
+            continue
+        text = m.text.rstrip("\x00")
+        if m.id:
+            chunks[m.id] = chunks.get(m.id, "") + text
+            if len(text) == 50:
+                continue
+            text = chunks.pop(m.id)
+        if pattern in text:
+            return text
+    raise AssertionError(f"no STATUSTEXT with {pattern!r}")
+
+
+def test_unsupported_commands_named_and_plan_cruise_speed(service, tmp_path: Path) -> None:
+    url, raw = service
+    good = _missions(tmp_path)["good"]
+    assert _cli("mission", "upload", str(good), "--connect", url).returncode == 0
+    items = _items_of(good)
+    loiter = [items[0], items[1],
+              MissionItem(2, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_CMD_NAV_LOITER_TIME,
+                          param1=5.0, x=items[1].x, y=items[1].y), items[3].with_seq(3)]
+    f = tmp_path / "loiter.waypoints"
+    write_mission_file(f, loiter)
+    text = ("Mission rejected: item 2: MAV_CMD_NAV_LOITER_TIME (19) not supported; supported: "
+            "MAV_CMD_NAV_WAYPOINT (16), MAV_CMD_DO_CHANGE_SPEED (178), MAV_CMD_DO_SET_REVERSE "
+            "(194)")
+    plan = _cli("plan", str(f))
+    assert plan.returncode == 2 and plan.stderr.strip() == f"vfo-rt: {f}: {text}"
+    up = _cli("mission", "upload", str(f), "--connect", url)
+    assert up.returncode == 2
+    assert f"{f}: {text} (MAV_MISSION_UNSUPPORTED); nothing sent" in up.stderr
+    result, said = _raw_upload(raw, loiter)
+    assert (result, said) == (mav.MAV_MISSION_UNSUPPORTED, text)
+    assert _same(_download(url, tmp_path), items)
+
+    # A command the service does not handle is named, in one STATUSTEXT.
+    raw.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_LOITER_TIME, 0, 5, 0, 0, 0, 0, 0, 0)
+    said = _texts_until(raw, "unsupported")
+    assert said == "MAV_CMD_NAV_LOITER_TIME (19) unsupported"
+
+    # A downloaded .plan carries the vehicle's cruise speed (WP_SPEED), not 1.
+    raw.mav.param_set_send(1, 1, b"WP_SPEED", 0.7, mav.MAV_PARAM_TYPE_REAL32)
+    assert raw.recv_match(type="PARAM_VALUE", blocking=True, timeout=5) is not None
+    out = tmp_path / "down.plan"
+    r = _cli("mission", "download", str(out), "--connect", url)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())["mission"]
+    assert doc["cruiseSpeed"] == pytest.approx(0.7) and doc["hoverSpeed"] == pytest.approx(0.7)
