@@ -224,9 +224,11 @@ def _waypoint(
         raise RouteError(it.seq, mav.MAV_MISSION_INVALID_PARAM6_Y, f"y {y:g} is not a finite number")
     dist_m = math.hypot(x, y)  # from home: the local NED origin
     if not dist_m <= settings.max_dist_m:
+        dist, limit = _distance_text(dist_m), _distance_text(settings.max_dist_m)
+        if dist == limit:  # "5.0 km from home, over the 5.0 km limit" would read as a bug
+            dist = f"just over {limit}"
         raise RouteError(it.seq, mav.MAV_MISSION_INVALID_PARAM5_X,
-                         f"way-point {_distance_text(dist_m)} from home, over the "
-                         f"{_distance_text(settings.max_dist_m)} limit (VFO_MAX_DIST)")
+                         f"way-point {dist} from home, over the {limit} limit (VFO_MAX_DIST)")
     r = it.param2
     if not (_finite(r) and r >= 0.0):
         raise RouteError(it.seq, mav.MAV_MISSION_INVALID_PARAM2, "acceptance radius must be >= 0")
