@@ -145,6 +145,12 @@ def test_nan_and_far_waypoints_refused_alike_everywhere(service, tmp_path: Path)
         assert said == text
         assert _same(_download(url, tmp_path), good)
 
+    # Sent anyway (--no-check), the service's own refusal reaches the user in the same words.
+    up = _cli("mission", "upload", str(files["far"]), "--connect", url, "--no-check")
+    assert up.returncode == 1
+    assert f'the vehicle says: "{FAR_TEXT}"' in up.stderr, up.stderr
+    assert _same(_download(url, tmp_path), good)
+
 
 def test_nan_sent_as_mission_item_int_arrives_as_the_equator_and_is_refused(service) -> None:
     """MISSION_ITEM_INT cannot carry a NaN (a careless tool sends 0): the distance limit catches
