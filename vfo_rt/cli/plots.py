@@ -3,8 +3,10 @@
 matplotlib is optional (`pip install vfo-rt[plot]`) and imported only when a figure is drawn,
 always with the Agg backend so that plotting works on a headless rover or CI machine.
 
-Axes follow the paper, not a map: x (north) horizontal, y (east) vertical, equal aspect, so a
-heading theta points along (cos theta, sin theta) on the page.
+Path axes follow the paper by default: x (north) horizontal, y (east) vertical, equal aspect,
+so a heading theta points along (cos theta, sin theta) on the page; `north_up=True` draws a map
+instead (east right, north up), for missions given in latitude/longitude. The .tlog reader is
+in `tlog_trace`.
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ import csv
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from vfo_rt.cli.tlog_trace import trace_from_tlog as trace_from_tlog  # its home before
 from vfo_rt.core.planner import Plan
 
 Trace = dict[str, list[Any]]
@@ -65,42 +68,58 @@ def _extent(plan: Plan | None, trace: Trace | None) -> float:
     return max(max(xs) - min(xs), max(ys) - min(ys), 1e-3)
 
 
-def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None) -> None:
+def _axes(north_up: bool) -> Callable[[float, float], tuple[float, float]]:
+    """(north, east) -> plot (horizontal, vertical): the paper's x right, y up, or north-up
+    (east right) as a map of a global mission is read."""
+    return (lambda n, e: (e, n)) if north_up else (lambda n, e: (n, e))
+
+
+def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None, north_up: bool = False) -> None:
     """Way-points, straight segments and the orientations theta_ti (planned vs given)."""
     L = arrow_m if arrow_m is not None else 0.08 * _extent(plan, None)
-    pts = [(w.x_m, w.y_m) for w in plan.waypoints]
+    xy = _axes(north_up)
+    pts = [xy(w.x_m, w.y_m) for w in plan.waypoints]
     if plan.start_xy is not None:
-        pts.insert(0, plan.start_xy)
-        ax.plot(*plan.start_xy, "ks", ms=6, mfc="none", label="start")
+        pts.insert(0, xy(*plan.start_xy))
+        ax.plot(*pts[0], "ks", ms=6, mfc="none", label="start")
     ax.plot([p[0] for p in pts], [p[1] for p in pts], ":", color="0.5", lw=1.0,
             label="straight segments")
     n = plan.n
     for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad), start=1):
         given = i == n  # only theta_tN comes from the user; S0-S7 plan the others
-        ax.plot([w.x_m, w.x_m + L * math.cos(th)], [w.y_m, w.y_m + L * math.sin(th)],
+        (h0, v0), (h1, v1) = xy(w.x_m, w.y_m), xy(w.x_m + L * math.cos(th), w.y_m + L * math.sin(th))
+        ax.plot([h0, h1], [v0, v1],
                 "-", color="tab:blue" if given else "tab:red", lw=2.5 if given else 1.8,
                 label=("given $\\theta_{tN}$" if given else "planned $\\theta_{ti}$")
                 if i in (1, n) else None)
-        ax.plot(w.x_m, w.y_m, "o", ms=5, mfc="white", mec="k", zorder=3)
-        ax.annotate(str(i), (w.x_m, w.y_m), textcoords="offset points", xytext=(5, -11),
+        ax.plot(h0, v0, "o", ms=5, mfc="white", mec="k", zorder=3)
+        ax.annotate(str(i), (h0, v0), textcoords="offset points", xytext=(5, -11),
                     fontsize=8)
 
 
-def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None) -> None:
+def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None, north_up: bool = False) -> None:
+    xy = _axes(north_up)
     if trace and trace.get("x"):
-        xs, ys = trace["x"], trace["y"]
-        ax.plot(xs, ys, "-", color="k", lw=1.2, label="path")
+        hs, vs = zip(*(xy(x, y) for x, y in zip(trace["x"], trace["y"], strict=True)))
+        ax.plot(hs, vs, "-", color="k", lw=1.2, label="path")
         th = trace.get("theta")
         if th:  # a few heading marks along the path, like the robot sketches of Figs. 4-5
             L = 0.05 * _extent(plan, trace)
+            xs, ys = trace["x"], trace["y"]
             step = max(1, len(xs) // 25)
             for k in range(0, len(xs), step):
-                ax.plot([xs[k], xs[k] + L * math.cos(th[k])], [ys[k], ys[k] + L * math.sin(th[k])],
+                (h0, v0) = xy(xs[k], ys[k])
+                (h1, v1) = xy(xs[k] + L * math.cos(th[k]), ys[k] + L * math.sin(th[k]))
+                ax.plot([h0, h1], [v0, v1],
                         "-", color="tab:green", lw=0.8, label="heading" if k == 0 else None)
     if plan is not None:
-        draw_plan(ax, plan)
-    ax.set_xlabel("x (north) [m]")
-    ax.set_ylabel("y (east) [m]")
+        draw_plan(ax, plan, north_up=north_up)
+    if north_up:
+        ax.set_xlabel("east [m]")
+        ax.set_ylabel("north [m]")
+    else:
+        ax.set_xlabel("x (north) [m]")
+        ax.set_ylabel("y (east) [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
@@ -223,21 +242,21 @@ def _save(fig: Any, path: str | Path) -> None:
 # --- figures ----------------------------------------------------------------------------------
 
 
-def plot_plan(plan: Plan, path: str | Path) -> None:
+def plot_plan(plan: Plan, path: str | Path, north_up: bool = False) -> None:
     """Way-points, straight segments and orientations (Figs. 4-5 without a path)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_path(ax, plan, None)
+    _draw_path(ax, plan, None, north_up)
     ax.set_title(f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={plan.eta:g}", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 
 
-def plot_path(plan: Plan | None, trace: Trace, path: str | Path) -> None:
+def plot_path(plan: Plan | None, trace: Trace, path: str | Path, north_up: bool = False) -> None:
     """The driven path over the plan (Figs. 4-5)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_path(ax, plan, trace)
+    _draw_path(ax, plan, trace, north_up)
     fig.tight_layout()
     _save(fig, path)
 
@@ -265,7 +284,7 @@ def plot_inputs(trace: Trace, path: str | Path, limit_names: Sequence[str] | Non
 
 
 def plot_run(plan: Plan | None, trace: Trace, path: str | Path,
-             limit_names: Sequence[str] | None = None) -> None:
+             limit_names: Sequence[str] | None = None, north_up: bool = False) -> None:
     """One PNG: the path on top, errors (linear, log) and inputs below. Panels whose data the
     trace lacks (e.g. no u1/u2 in a .tlog without setpoints) are left out."""
     if not trace.get("t"):
@@ -276,7 +295,7 @@ def plot_run(plan: Plan | None, trace: Trace, path: str | Path,
     rows = 1 + int(has_err) + int(has_u)
     fig = plt.figure(figsize=(11, 5.5 + 3.2 * (rows - 1)))
     gs = fig.add_gridspec(rows, 2, height_ratios=[1.7] + [1.0] * (rows - 1))
-    _draw_path(fig.add_subplot(gs[0, :]), plan, trace)
+    _draw_path(fig.add_subplot(gs[0, :]), plan, trace, north_up)
     r = 1
     if has_err:
         _draw_errors(fig.add_subplot(gs[r, 0]), fig.add_subplot(gs[r, 1]), plan, trace)
@@ -351,104 +370,3 @@ def relative_time(trace: Trace) -> Trace:
         t0 = t[0]
         out["t"] = [v - t0 for v in t]
     return out
-
-
-def _yaw_from_quaternion(q: Sequence[float]) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def trace_from_tlog(path: str | Path) -> Trace:
-    """Path (t, theta, x, y) from a .tlog; u1, u2 from the setpoints the service sent, and
-    `segment` from MISSION_ITEM_REACHED where those are in the log.
-
-    Time is the firmware's boot time (the messages' own stamps), so runs with --speedup or
-    --lockstep plot against simulated time, relative to the first pose sample. ODOMETRY is used
-    when present (what the controller saw); else LOCAL_POSITION_NED paired with ATTITUDE.
-    Messages repeated by several senders carry the same stamp and are merged."""
-    from pymavlink import mavutil
-
-    mlog = mavutil.mavlink_connection(str(path))
-    odom: dict[int, tuple[float, float, float]] = {}
-    lpn: dict[int, tuple[float, float]] = {}
-    att: dict[int, float] = {}
-    setp: dict[int, tuple[float, float]] = {}
-    reached: list[tuple[float, int]] = []  # (wall time, seq)
-    wall_of_ms: list[tuple[float, int]] = []  # (wall time, boot ms): to place the reached ones
-    types = ["ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED",
-             "MISSION_ITEM_REACHED"]
-    try:
-        while True:
-            m = mlog.recv_match(type=types)
-            if m is None:
-                break
-            t = m.get_type()
-            if t == "ODOMETRY" and m.frame_id == mavutil.mavlink.MAV_FRAME_LOCAL_NED:
-                ms = int(m.time_usec // 1000)
-                odom[ms] = (_yaw_from_quaternion(m.q), float(m.x), float(m.y))
-                wall_of_ms.append((m._timestamp, ms))
-            elif t == "LOCAL_POSITION_NED":
-                lpn[int(m.time_boot_ms)] = (float(m.x), float(m.y))
-                wall_of_ms.append((m._timestamp, int(m.time_boot_ms)))
-            elif t == "ATTITUDE":
-                att[int(m.time_boot_ms)] = float(m.yaw)
-            elif t == "SET_POSITION_TARGET_LOCAL_NED":
-                setp[int(m.time_boot_ms)] = (float(m.yaw_rate), float(m.vx))
-            elif t == "MISSION_ITEM_REACHED":
-                reached.append((m._timestamp, int(m.seq)))
-    finally:
-        mlog.close()
-
-    samples = sorted(odom.items()) if odom else _pair_with_attitude(lpn, att)
-    tr: Trace = {"t": [], "theta": [], "x": [], "y": []}
-    if not samples:
-        return tr
-    t0 = samples[0][0]
-    for ms, (th, x, y) in samples:
-        tr["t"].append((ms - t0) * 1e-3)
-        tr["theta"].append(th)
-        tr["x"].append(x)
-        tr["y"].append(y)
-    if setp:  # the command answering each sample; 0 where none was sent (not armed)
-        tr["u1"] = [setp.get(ms, (0.0, 0.0))[0] for ms, _ in samples]
-        tr["u2"] = [setp.get(ms, (0.0, 0.0))[1] for ms, _ in samples]
-    if reached:
-        tr["segment"] = _segments_from_reached(samples, reached, sorted(wall_of_ms))
-    return tr
-
-
-def _pair_with_attitude(lpn: dict[int, tuple[float, float]], att: dict[int, float],
-                        max_gap_ms: int = 200) -> list[tuple[int, tuple[float, float, float]]]:
-    """Each position with the nearest-in-time yaw. A firmware need not stamp the two messages
-    alike (ArduPilot doesn't); vfo-sim does, and then the pairing is exact."""
-    import bisect
-
-    att_ms = sorted(att)
-    out = []
-    for ms, (x, y) in sorted(lpn.items()):
-        k = bisect.bisect_left(att_ms, ms)
-        near = [a for a in att_ms[max(0, k - 1):k + 1] if abs(a - ms) <= max_gap_ms]
-        if near:
-            a = min(near, key=lambda a: abs(a - ms))
-            out.append((ms, (att[a], x, y)))
-    return out
-
-
-def _segments_from_reached(samples: list[tuple[int, Any]], reached: list[tuple[float, int]],
-                           wall_of_ms: list[tuple[float, int]]) -> list[int]:
-    """Active way-point index per sample: 1 + the number of distinct way-points reached so far.
-    A reached report carries wall time only; it is placed at the latest pose stamp seen by
-    then. Duplicates (one copy per ground-station link) count once."""
-    import bisect
-
-    walls = [w for w, _ in wall_of_ms]
-    switch_ms: list[int] = []
-    seen: set[int] = set()
-    for wall, seq in sorted(reached):
-        if seq in seen:
-            continue
-        seen.add(seq)
-        k = bisect.bisect_right(walls, wall) - 1
-        switch_ms.append(wall_of_ms[k][1] if k >= 0 else -1)
-    switch_ms.sort()
-    return [1 + bisect.bisect_right(switch_ms, ms) for ms, _ in samples]
