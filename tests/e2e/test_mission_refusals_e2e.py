@@ -15,10 +15,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import ROOT, Processes, free_port, start_sim
 from vfo_rt.core.geo import ned_to_latlon
 from vfo_rt.mission.files import parse_wpl, read_mission_file, write_mission_file
 from vfo_rt.mission.items import MissionItem, to_mission_item, to_mission_item_int
+from vfo_rt.testing import Harness, free_port, start_sim
+
+ROOT = Path(__file__).resolve().parents[2]
+
 
 HOME = (-35.363261, 149.165230, 584.0)  # vfo-sim's default home: the local origin
 NAN_TEXT = "Mission rejected: item 2: latitude nan is not a finite number"
@@ -101,7 +104,7 @@ def _same(a: list[MissionItem], b: list[MissionItem]) -> bool:
 def service():
     """vfo-sim + vfo-rt run; a link for the mission tool (the service sends to its udpin port)
     and one for the raw ground station (the service listens)."""
-    procs = Processes()
+    procs = Harness()
     try:
         _sim, port = start_sim(procs, "--lockstep")
         tool_port, raw_port = free_port(), free_port()

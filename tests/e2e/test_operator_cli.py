@@ -14,13 +14,14 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.e2e import ROOT
 from vfo_rt.io.tlog import TlogWriter
 
 needs_mpl = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None,
                                reason="matplotlib not installed")
 LOITER = ("item 2: MAV_CMD_NAV_LOITER_TIME (19) not supported; supported: MAV_CMD_NAV_WAYPOINT "
           "(16), MAV_CMD_DO_CHANGE_SPEED (178), MAV_CMD_DO_SET_REVERSE (194)")
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _cli(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:

@@ -8,7 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from tests.e2e import ROOT, Processes, free_port, start_sim
+from vfo_rt.testing import Harness, free_port, start_sim
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _run_argv(sim_port: int, state_dir: Path) -> list[str]:
@@ -27,7 +29,7 @@ def _wait_holder(lock: Path, pid: int, timeout_s: float = 15.0) -> None:
 
 def test_second_run_on_the_same_state_dir_refuses(tmp_path: Path) -> None:
     state = tmp_path / "state"
-    procs = Processes()
+    procs = Harness()
     try:
         _sim, port = start_sim(procs)
         first = procs.start(_run_argv(port, state))
