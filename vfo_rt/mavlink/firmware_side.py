@@ -1,5 +1,9 @@
 """The firmware side of the service, sans-IO: odometry in, setpoints and upkeep out.
 
+Streams are negotiated (vfo_rt/mavlink/streams.py): each request's COMMAND_ACK is read, a
+refused rate falls back to one the firmware grants, retries are bounded and backed off, and the
+sample rate actually received is measured (`rates`) and told to the operator (`statustexts`).
+
 Reads ODOMETRY (local NED) or LOCAL_POSITION_NED + ATTITUDE, whichever the firmware sends;
 tracks the firmware's mode and armed state from its HEARTBEAT and COMMAND_ACKs; asks for the
 streams it needs; and moves the firmware to the state the service wants (GUIDED + armed while
@@ -17,9 +21,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as mav
+from pymavlink.dialects.v20 import ardupilotmega as mav  # type: ignore[import-untyped]
 
 from vfo_rt.core.geo import valid_origin
+from vfo_rt.mavlink.streams import Rates, StreamNegotiator
 
 ROVER_HOLD, ROVER_GUIDED = 4, 15
 SETPOINT_TYPE_MASK = 0x05E7  # ArduPilot Rover "velocity + yaw rate": vx, vy, yaw_rate used
@@ -33,6 +38,12 @@ EV_LEFT_GUIDED = "left_guided"  # it left GUIDED by itself while armed for us
 EV_ENGAGE_FAILED = "engage_failed"  # it refused, or never confirmed, arm/GUIDED
 EV_ORIGIN = "origin"  # its local origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) is new or changed
 EV_ODOMETRY = "odometry"  # first ODOMETRY after a stream request: LPN/ATTITUDE can slow down
+EV_STREAMS = "streams"  # streams settled and the received rate measured (FirmwareSide.rates)
+
+GLOBAL_POSITION_US = 2e5  # 5 Hz: only for GLOBAL_POSITION_INT relayed to ground stations
+RENEGOTIATE_S = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)  # gaps between renegotiations without samples
+ORIGIN_RETRY_S = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)  # GPS_GLOBAL_ORIGIN asked again while unknown
+STALE_SAMPLES_S = 1.0  # no pose sample this long after settling: the streams are gone
 
 
 @dataclass(slots=True)
@@ -72,12 +83,22 @@ class FirmwareSide:
         self._next_cmd_wall = 0.0
         self.statustexts: list[str] = []  # firmware STATUSTEXTs to relay to ground stations
         self.events: list[str] = []  # EV_* for the service; it clears the list
+        self.autopilot: int | None = None  # MAV_AUTOPILOT_* from its heartbeat
+        self.streams = StreamNegotiator(fw_sysid, fw_compid)
+        self._now_s = 0.0  # latest wall time seen (handle/upkeep): the service's stream calls
+        self._last_sample_wall: float | None = None
+        self._renegotiations = 0
+        self._next_negotiation_s = 0.0
+        self._restart_streams = False  # the firmware rebooted: negotiate again at upkeep
+        self._origin_tries = 0
+        self._next_origin_s: float | None = None
 
     # ---- input -------------------------------------------------------------------------
     def handle(self, msg: Any, wall_s: float) -> bool:
         """Take one message from the firmware link. True when it produced a new odometry sample."""
         if msg.get_srcSystem() != self.fw_sysid:
             return False
+        self._now_s = max(self._now_s, wall_s)
         t = msg.get_type()
         if t == "ODOMETRY":
             if msg.frame_id != mav.MAV_FRAME_LOCAL_NED:
@@ -96,19 +117,24 @@ class FirmwareSide:
             return self._pair(wall_s)
         if t == "HEARTBEAT":
             if msg.get_srcComponent() == self.fw_compid and msg.type != mav.MAV_TYPE_GCS:
+                self.autopilot = int(msg.autopilot)
                 self.fw_mode = int(msg.custom_mode)
                 self.fw_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 self._check_drift()
         elif t == "COMMAND_ACK":
             self.handle_ack(msg)
+        elif t == "PARAM_VALUE":
+            self.streams.on_param(str(msg.param_id), float(msg.param_value), wall_s)
         elif t == "GPS_GLOBAL_ORIGIN":
             self._set_origin(msg.latitude * 1e-7, msg.longitude * 1e-7)
         elif t == "HOME_POSITION" and self.origin_latlon is None:
             self._set_origin(msg.latitude * 1e-7, msg.longitude * 1e-7)
         elif t == "GLOBAL_POSITION_INT":
             self.global_pos = msg
-        elif t == "STATUSTEXT" and len(self.statustexts) < 16:
-            self.statustexts.append(str(msg.text))
+        elif t == "STATUSTEXT":
+            self.streams.on_text(str(msg.text))
+            if len(self.statustexts) < 16:
+                self.statustexts.append(str(msg.text))
         return False
 
     def _set_origin(self, lat: float, lon: float) -> None:
@@ -136,6 +162,12 @@ class FirmwareSide:
             # Time went backwards: the firmware rebooted. Take the new time base; the service
             # disarms, since a controller state from before means nothing now.
             self.events.append(EV_RESTARTED)
+            self._restart_streams = True  # its stream settings died with it
+        self._last_sample_wall = wall_s
+        self._renegotiations = 0
+        self.streams.on_sample(wall_s, int(t_ms))
+        if self.streams.texts:
+            self._relay_stream_texts()
         self.odom = Odometry(t_s, yaw, x, y, wall_s, int(t_ms))
         self.odom_seq += 1
         return True
@@ -143,6 +175,16 @@ class FirmwareSide:
     def handle_ack(self, msg: Any) -> None:
         """Believe an accepted arm/mode command before the next heartbeat confirms it; a refused
         arm/GUIDED ends the attempt at once (retrying a refusal only delays telling the pilot)."""
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self.sysid):
+            return  # the answer to someone else's command (e.g. one forwarded for a station)
+        if msg.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.streams.on_ack(int(msg.result), self._now_s)
+            return
+        if msg.command == mav.MAV_CMD_REQUEST_MESSAGE:
+            if msg.result == mav.MAV_RESULT_ACCEPTED and self._next_origin_s is not None:
+                self._next_origin_s = self._now_s + 2.0  # the message itself should follow
+            return
         if msg.command not in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE):
             return
         if msg.result == mav.MAV_RESULT_ACCEPTED:
@@ -195,7 +237,13 @@ class FirmwareSide:
                 self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1 if armed else 0)]
 
     def upkeep(self, wall_s: float) -> list[Any]:
-        """Commands that move the firmware toward the wanted state, at most every 0.5 s."""
+        """Commands that move the firmware toward the wanted state, at most every 0.5 s, and the
+        stream negotiation's due requests."""
+        self._now_s = max(self._now_s, wall_s)
+        out = self._stream_upkeep(wall_s)
+        return out + self._engage_upkeep(wall_s)
+
+    def _engage_upkeep(self, wall_s: float) -> list[Any]:
         if self.confirmed or wall_s < self._next_cmd_wall:
             return []
         if self._satisfied() and self.fw_mode is not None:
@@ -206,7 +254,7 @@ class FirmwareSide:
             self._give_up()
             return []
         self._next_cmd_wall = wall_s + COMMAND_RETRY_S
-        out = []
+        out: list[Any] = []
         if self.want_mode is not None and self.fw_mode != self.want_mode:
             out.append(self.set_mode_cmd(self.want_mode))
         if self.fw_armed != self.want_armed or self.fw_mode is None:
@@ -220,27 +268,77 @@ class FirmwareSide:
             SETPOINT_TYPE_MASK, 0.0, 0.0, 0.0, u2_mps, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, u1_radps,
         )
 
-    def stream_requests(self, rate_hz: float) -> list[Any]:
-        """Ask for odometry at the loop rate (both forms: the firmware sends what it has)."""
+    def stream_requests(self, rate_hz: float, wall_s: float | None = None) -> list[Any]:
+        """The service wants pose streams at `rate_hz` (it asks on link-up and while odometry
+        is missing). Negotiates the first time, when the rate changes, and again only when no
+        sample has come since, at growing gaps (RENEGOTIATE_S): asking again cannot storm."""
+        now = self._now_s if wall_s is None else max(self._now_s, wall_s)
+        self._now_s = now
+        neg = self.streams
+        if neg.reqs and rate_hz == neg.rate_hz and not self._restart_streams:
+            if not neg.settled or now < self._next_negotiation_s:
+                return []  # under way (upkeep drives it) / backing off
+            if self._last_sample_wall is not None and now - self._last_sample_wall < STALE_SAMPLES_S:
+                return []  # samples flow: nothing to ask
+        return self._negotiate(rate_hz, now)
+
+    def _negotiate(self, rate_hz: float, now: float) -> list[Any]:
+        self._restart_streams = False
         self._odometry_announced = False  # a rebooted firmware may not have ODOMETRY
         self.uses_odometry_msg = False
+        gap = RENEGOTIATE_S[min(self._renegotiations, len(RENEGOTIATE_S) - 1)]
+        self._renegotiations += 1
+        self._next_negotiation_s = now + gap
         us = 1e6 / rate_hz
-        out = []
-        for msg_id, interval in (
-            (mav.MAVLINK_MSG_ID_ODOMETRY, us),
-            (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, us),
-            (mav.MAVLINK_MSG_ID_ATTITUDE, us),
-            (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2e5),
-        ):
-            out.append(self._command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval))
-        out.append(self._command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
+        wanted = {mav.MAVLINK_MSG_ID_ODOMETRY: us, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: us,
+                  mav.MAVLINK_MSG_ID_ATTITUDE: us,
+                  mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: GLOBAL_POSITION_US}
+        # ArduPilot refuses rates above its scheduler's: know its loop rate before it says no.
+        ask = self.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+        out = self.streams.start(rate_hz, now, wanted, ask_loop_rate=ask)
+        self._origin_tries = 0
+        self._next_origin_s = now
+        return out + self._origin_request(now)
+
+    def _origin_request(self, now: float) -> list[Any]:
+        if self._next_origin_s is None or now < self._next_origin_s:
+            return []
+        if self.origin_latlon is not None:
+            self._next_origin_s = None
+            return []
+        gap = ORIGIN_RETRY_S[min(self._origin_tries, len(ORIGIN_RETRY_S) - 1)]
+        self._origin_tries += 1
+        self._next_origin_s = now + gap
+        return [self._command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)]
+
+    def _stream_upkeep(self, wall_s: float) -> list[Any]:
+        if self._restart_streams and self.streams.rate_hz > 0:
+            return self._negotiate(self.streams.rate_hz, wall_s)
+        out = self.streams.poll(wall_s) + self._origin_request(wall_s)
+        if self.streams.texts:
+            self._relay_stream_texts()
         return out
+
+    def _relay_stream_texts(self) -> None:
+        texts, self.streams.texts = self.streams.texts, []
+        self.statustexts += texts
+        self.events.append(EV_STREAMS)
+
+    @property
+    def rates(self) -> Rates | None:
+        """The pose sample rate measured (firmware clock, wall clock, their ratio), or None."""
+        return self.streams.rates
+
+    def min_odometry_timeout_s(self) -> float | None:
+        """Three wall-clock sample periods: a shorter odometry timeout trips on every gap."""
+        r = self.streams.rates
+        return 3.0 / r.wall_hz if r is not None and r.wall_hz > 0 else None
 
     def slow_pose_streams(self) -> list[Any]:
         """ODOMETRY arrives, so LPN + ATTITUDE at the loop rate would only load the link:
         back to the firmware's default intervals (0 = default)."""
-        return [self._command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0)
-                for msg_id in (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE)]
+        return self.streams.defaults(
+            (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE), self._now_s)
 
     def companion_heartbeat(self) -> Any:
         return mav.MAVLink_heartbeat_message(
