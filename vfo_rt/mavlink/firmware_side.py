@@ -86,6 +86,7 @@ class FirmwareSide:
         self.autopilot: int | None = None  # MAV_AUTOPILOT_* from its heartbeat
         self.streams = StreamNegotiator(fw_sysid, fw_compid)
         self._now_s = 0.0  # latest wall time seen (handle/upkeep): the service's stream calls
+        self._time_known = False  # False: requests so far were stamped 0, shifted when it is
         self._last_sample_wall: float | None = None
         self._renegotiations = 0
         self._next_negotiation_s = 0.0
@@ -98,7 +99,7 @@ class FirmwareSide:
         """Take one message from the firmware link. True when it produced a new odometry sample."""
         if msg.get_srcSystem() != self.fw_sysid:
             return False
-        self._now_s = max(self._now_s, wall_s)
+        self._clock(wall_s)
         t = msg.get_type()
         if t == "ODOMETRY":
             if msg.frame_id != mav.MAV_FRAME_LOCAL_NED:
@@ -239,7 +240,7 @@ class FirmwareSide:
     def upkeep(self, wall_s: float) -> list[Any]:
         """Commands that move the firmware toward the wanted state, at most every 0.5 s, and the
         stream negotiation's due requests."""
-        self._now_s = max(self._now_s, wall_s)
+        self._clock(wall_s)
         out = self._stream_upkeep(wall_s)
         return out + self._engage_upkeep(wall_s)
 
@@ -272,8 +273,9 @@ class FirmwareSide:
         """The service wants pose streams at `rate_hz` (it asks on link-up and while odometry
         is missing). Negotiates the first time, when the rate changes, and again only when no
         sample has come since, at growing gaps (RENEGOTIATE_S): asking again cannot storm."""
-        now = self._now_s if wall_s is None else max(self._now_s, wall_s)
-        self._now_s = now
+        if wall_s is not None:
+            self._clock(wall_s)
+        now = self._now_s
         neg = self.streams
         if neg.reqs and rate_hz == neg.rate_hz and not self._restart_streams:
             if not neg.settled or now < self._next_negotiation_s:
@@ -281,6 +283,15 @@ class FirmwareSide:
             if self._last_sample_wall is not None and now - self._last_sample_wall < STALE_SAMPLES_S:
                 return []  # samples flow: nothing to ask
         return self._negotiate(rate_hz, now)
+
+    def _clock(self, wall_s: float) -> None:
+        if not self._time_known:
+            self._time_known = True
+            self.streams.shift(wall_s)
+            self._next_negotiation_s += wall_s
+            if self._next_origin_s is not None:
+                self._next_origin_s += wall_s
+        self._now_s = max(self._now_s, wall_s)
 
     def _negotiate(self, rate_hz: float, now: float) -> list[Any]:
         self._restart_streams = False

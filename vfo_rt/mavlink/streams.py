@@ -22,6 +22,7 @@ announced in `texts`, with what to change on the autopilot to get more.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,7 +84,7 @@ class StreamNegotiator:
         self.loop_rate_hz: float | None = None
         self._param_tries = 0
         self._param_next_s: float | None = None  # None: not asked for
-        self._window: list[tuple[float, int]] = []  # (wall s, firmware ms) of recent samples
+        self._window: deque[tuple[float, int]] = deque()  # (wall s, firmware ms) of recent samples
         self.rates: Rates | None = None
         self.announced = False
         self.texts: list[str] = []  # for the operator (the service relays them)
@@ -109,6 +110,15 @@ class StreamNegotiator:
         for i in msg_ids:
             self.reqs[i] = Request(i, 0.0, 0.0, next_s=now_s)
         return self.poll(now_s)
+
+    def shift(self, dt_s: float) -> None:
+        """Move every pending time by dt_s: requests made before the caller knew the time were
+        stamped 0 (the service asks for streams the moment its link comes up)."""
+        self._fifo = [(i, t + dt_s) for i, t in self._fifo]
+        for r in self.reqs.values():
+            r.next_s += dt_s
+        if self._param_next_s is not None:
+            self._param_next_s += dt_s
 
     @property
     def settled(self) -> bool:
@@ -160,8 +170,8 @@ class StreamNegotiator:
         if w and t_ms <= w[-1][1]:
             w.clear()  # a new time base (reboot): measure afresh
         w.append((wall_s, t_ms))
-        while len(w) > MEASURE_MIN_SAMPLES and w[-1][0] - w[0][0] > MEASURE_S:
-            w.pop(0)
+        while len(w) > MEASURE_MIN_SAMPLES + 1 and w[-1][0] - w[1][0] >= MEASURE_S:
+            w.popleft()  # keep just over MEASURE_S of samples
         n, dw, db = len(w) - 1, w[-1][0] - w[0][0], (w[-1][1] - w[0][1]) * 1e-3
         if n >= MEASURE_MIN_SAMPLES and dw >= MEASURE_S and db > 0:
             self.rates = Rates(n / db, n / dw, db / dw)
