@@ -204,3 +204,24 @@ def test_ardupilot_floor_rule():
     assert st.ardupilot_min_interval_us(400) == 4000  # 2500 us / 800 -> 3.125 -> 4 ms
     assert st.loop_rate_for_interval(20000) == 63
     assert st.loop_rate_for_interval(25000) == 50
+
+
+def test_origin_asked_again_with_back_off_until_known():
+    fw = FirmwareSide(1)
+    ap = ArduPilotLike(fw)
+    fw.handle(heartbeat(), 0.0)
+    asks: list[float] = []
+    t = 0.0
+    out = fw.stream_requests(50.0, t)
+    while t < 40:
+        asks += [t for m in out if m.get_type() == "COMMAND_LONG"
+                 and m.command == mav.MAV_CMD_REQUEST_MESSAGE]
+        ap.feed(out, t)  # accepted, but no GPS_GLOBAL_ORIGIN follows (EKF origin not set)
+        t = ap.samples(fw, t, 0.5, 40, 1)  # samples flow: no renegotiation
+        out = fw.upkeep(t)
+    gaps = [b - a for a, b in zip(asks, asks[1:])]
+    assert gaps == sorted(gaps) and len(asks) <= 7 and gaps[-1] >= 8
+    fw.handle(rx(mav.MAVLink_gps_global_origin_message(-353632610, 1491652300, 584000)), t)
+    later = [m for k in range(120) for m in fw.upkeep(t + 0.5 * k)
+             if m.get_type() == "COMMAND_LONG" and m.command == mav.MAV_CMD_REQUEST_MESSAGE]
+    assert later == []

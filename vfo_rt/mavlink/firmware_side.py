@@ -184,7 +184,8 @@ class FirmwareSide:
             return
         if msg.command == mav.MAV_CMD_REQUEST_MESSAGE:
             if msg.result == mav.MAV_RESULT_ACCEPTED and self._next_origin_s is not None:
-                self._next_origin_s = self._now_s + 2.0  # the message itself should follow
+                # the message itself should follow; never sooner than the back-off says
+                self._next_origin_s = max(self._next_origin_s, self._now_s + 2.0)
             return
         if msg.command not in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE):
             return
