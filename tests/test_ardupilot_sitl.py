@@ -74,6 +74,8 @@ class CountingRelay:
                         upstream.sendall(data)
                     else:
                         client.sendall(data)
+        except OSError:
+            return  # one side went away (the service stopped first): the relay ends
         finally:
             client.close()
             upstream.close()
