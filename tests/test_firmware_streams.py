@@ -225,3 +225,20 @@ def test_origin_asked_again_with_back_off_until_known():
     later = [m for k in range(120) for m in fw.upkeep(t + 0.5 * k)
              if m.get_type() == "COMMAND_LONG" and m.command == mav.MAV_CMD_REQUEST_MESSAGE]
     assert later == []
+
+
+def test_samples_from_before_the_grant_do_not_count():
+    fw = FirmwareSide(1)
+    ap = ArduPilotLike(fw)
+    fw.handle(heartbeat(), 0.0)
+    out = fw.stream_requests(50.0, 0.0)  # answers held back: the default 1 Hz flows first
+    t = ap.samples(fw, 0.0, 3.0, 1, 10)
+    ap.feed(out, t)
+    for _ in range(4):
+        t += 0.5
+        ap.feed(fw.upkeep(t), t)
+    assert fw.streams.settled
+    fw.statustexts.clear()
+    ap.samples(fw, t, 2.5, 40, 10)
+    assert fw.rates is not None and abs(fw.rates.boot_hz - 40) < 0.5
+    assert fw.statustexts[0] == "Pose 40 Hz via LPN+ATTITUDE (want 50)"  # the first announced

@@ -87,6 +87,7 @@ class StreamNegotiator:
         self._window: deque[tuple[float, int]] = deque()  # (wall s, firmware ms) of recent samples
         self.rates: Rates | None = None
         self.announced = False
+        self._measuring = False  # the window holds only samples from after settling
         self.texts: list[str] = []  # for the operator (the service relays them)
         self.commands_sent = 0
 
@@ -98,7 +99,7 @@ class StreamNegotiator:
         self.reqs = {i: Request(i, us, us, next_s=now_s) for i, us in streams.items()}
         self._fifo.clear()
         self._window.clear()
-        self.rates, self.announced = None, False
+        self.rates, self.announced, self._measuring = None, False, False
         out = self.poll(now_s)
         if ask_loop_rate and self.loop_rate_hz is None and self._param_tries == 0:
             out += self._ask_loop_rate(now_s)
@@ -109,6 +110,7 @@ class StreamNegotiator:
         """Put streams back to the firmware's default interval (0), answers tracked likewise."""
         for i in msg_ids:
             self.reqs[i] = Request(i, 0.0, 0.0, next_s=now_s)
+        self._measuring = False
         return self.poll(now_s)
 
     def shift(self, dt_s: float) -> None:
@@ -167,6 +169,9 @@ class StreamNegotiator:
 
     def on_sample(self, wall_s: float, t_ms: int) -> None:
         w = self._window
+        if self.settled and not self._measuring:
+            self._measuring = True
+            w.clear()  # samples from before the grant would lower the rate measured
         if w and t_ms <= w[-1][1]:
             w.clear()  # a new time base (reboot): measure afresh
         w.append((wall_s, t_ms))
