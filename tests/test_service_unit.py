@@ -214,7 +214,7 @@ def driving(r: Rig, ticks: int = 50) -> Rig:
 
 
 def heartbeat(r: Rig):
-    return r.svc._heartbeat()
+    return r.svc.streams.heartbeat()
 
 
 # ---- commands ---------------------------------------------------------------------------
@@ -590,7 +590,7 @@ def test_heartbeat(rig: Rig):
 def test_nav_controller_output_and_vehicle_time(loaded: Rig):
     r = driving(loaded, 100)
     st = r.svc.ctl.status
-    nav = r.svc._nav_output()
+    nav = r.svc.streams.nav_output()
     assert nav.nav_bearing == round(math.degrees(math.remainder(st.theta_a_rad, 2 * math.pi)))
     assert nav.wp_dist == round(st.e_norm_m)
     assert nav.xtrack_error == pytest.approx(st.xtrack_m, abs=1e-5)

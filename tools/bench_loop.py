@@ -205,7 +205,7 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             run = LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
                           s["err_max_s"], s["tick_p50_s"], s["tick_p99_s"], int(s["overruns"]),
                           (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)),
-                          late=list(svc.deadlines.recent_overruns), steal_s=st1 - st0)
+                          late=list(svc.loop.deadlines.recent_overruns), steal_s=st1 - st0)
             if bare is not None:
                 out, _ = bare.communicate(timeout=seconds + 30)
                 run.floor = LoopRun(**json.loads(out))

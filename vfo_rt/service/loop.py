@@ -16,14 +16,37 @@ import logging
 import math
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-from vfo_rt.io.clock import Deadlines
-
-if TYPE_CHECKING:
-    from vfo_rt.service.service import Service
+from vfo_rt.io.clock import Clock, Deadlines, LoopStats
 
 log = logging.getLogger("vfo_rt.service.loop")
+
+
+class _Firmware(Protocol):
+    odom_seq: int  # counts new samples
+    odom: Any  # the newest sample (t_s: firmware time, wall_s: arrival) or None
+
+
+class _Counters(Protocol):
+    ticks: int
+    exceptions: int
+
+
+class Host(Protocol):
+    """What a loop drives (the service)."""
+
+    wall: Clock
+    rate_hz: float
+    counters: _Counters
+    fw: _Firmware
+
+    def fds(self) -> list[int]: ...
+    def read_links(self, wall_s: float) -> bool: ...
+    def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True,
+             read: bool = False) -> None: ...
+    def tick(self, loop_s: float, wall_s: float) -> None: ...  # step(read=True)
+
 
 SPIN_MARGIN_S = 0.00015  # the last stretch before a deadline is spun, not slept (precision)
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
@@ -69,46 +92,6 @@ class PhaseLock:
         return delta
 
 
-def _stopped(svc: Service, stop: Any, max_ticks: int | None) -> bool:
-    return (stop is not None and stop.is_set()) or (
-        max_ticks is not None and svc.counters.ticks >= max_ticks)
-
-
-def run_wall(svc: Service, stop: Any = None, max_ticks: int | None = None) -> None:
-    wall = svc.wall
-    T = 1.0 / svc.rate_hz
-    dl = svc.deadlines = Deadlines(T, wall.now())
-    svc.stats.deadlines = dl
-    lock = PhaseLock(T) if svc.cfg.phase_lock else None
-    svc.phase_lock = lock
-    waitable = hasattr(wall, "wait_readable")
-    while not _stopped(svc, stop, max_ticks):
-        target = dl.next()
-        while True:  # wait for the deadline, reading what arrives meanwhile
-            now = wall.now()
-            if now >= target - SPIN_MARGIN_S:
-                break
-            fds = svc.fds()
-            if fds and waitable:
-                if wall.wait_readable(fds, target - SPIN_MARGIN_S):
-                    if svc.read_links(wall.now()) and lock is not None:
-                        lock.arrival(svc.fw.odom.wall_s, dl.t0_s)  # type: ignore[union-attr]
-            else:
-                wall.sleep_until(target - SPIN_MARGIN_S)
-        wall.sleep_until(target)
-        start = wall.now()
-        try:
-            svc.tick(start, start)
-        except Exception:
-            svc.counters.exceptions += 1
-            log.exception("tick failed")
-        end = wall.now()
-        svc.stats.record(start - target, end - start)
-        dl.after_tick(end)
-        if lock is not None and (delta := lock.correction()) is not None:
-            _shift_grid(dl, delta, wall.now())
-
-
 def _shift_grid(dl: Deadlines, delta: float, now: float) -> None:
     """Move the grid by delta; never so that the next deadline is already past."""
     if dl.next() + delta < now + SPIN_MARGIN_S:
@@ -116,32 +99,87 @@ def _shift_grid(dl: Deadlines, delta: float, now: float) -> None:
     dl.t0_s += delta
 
 
-def run_vehicle_clock(svc: Service, stop: Any = None, max_ticks: int | None = None) -> None:
-    wall = svc.wall
-    last_seq = svc.fw.odom_seq
-    last_wall_jobs = 0.0
-    waitable = hasattr(wall, "wait_readable")
-    while not _stopped(svc, stop, max_ticks):
-        fds = svc.fds()
-        if fds and waitable:
-            wall.wait_readable(fds, wall.now() + VEHICLE_POLL_S)
+class Loop:
+    """Runs a Host; owns its deadline grid, its phase lock and its timing figures (`stats`).
+
+    A tick is host.step(): on the wall clock through host.tick() (which reads what is left
+    first), on the vehicle clock after the read that brought a new sample."""
+
+    def __init__(self, host: Host, phase_lock: bool = True) -> None:
+        self.host = host
+        self.use_phase_lock = phase_lock
+        self.stats = LoopStats(1.0 / host.rate_hz)
+        self.deadlines: Deadlines | None = None  # the wall-clock grid, once running
+        self.phase_lock: PhaseLock | None = None
+
+    def run(self, vehicle_clock: bool, stop: Any = None, max_ticks: int | None = None) -> None:
+        if vehicle_clock:
+            self.run_vehicle_clock(stop, max_ticks)
         else:
-            wall.sleep_until(wall.now() + 0.001)
-        now = wall.now()
-        try:
-            svc.read_links(now)
-            if svc.fw.odom_seq != last_seq:
-                last_seq = svc.fw.odom_seq
-                t0 = time.perf_counter()
-                svc.counters.ticks += 1
-                svc.sched.run(svc.fw.odom.t_s, now)  # type: ignore[union-attr]
-                svc.flush()
-                svc.stats.record(0.0, time.perf_counter() - t0)
-                last_wall_jobs = now
-            elif now - last_wall_jobs > WALL_JOBS_S:
-                last_wall_jobs = now
-                svc.sched.run(math.nan, now, loop_jobs=False)
-                svc.flush()
-        except Exception:
-            svc.counters.exceptions += 1
-            log.exception("tick failed")
+            self.run_wall(stop, max_ticks)
+
+    def _stopped(self, stop: Any, max_ticks: int | None) -> bool:
+        return (stop is not None and stop.is_set()) or (
+            max_ticks is not None and self.host.counters.ticks >= max_ticks)
+
+    def run_wall(self, stop: Any = None, max_ticks: int | None = None) -> None:
+        svc = self.host
+        wall = svc.wall
+        T = 1.0 / svc.rate_hz
+        dl = self.deadlines = Deadlines(T, wall.now())
+        self.stats.deadlines = dl
+        lock = self.phase_lock = PhaseLock(T) if self.use_phase_lock else None
+        waitable = hasattr(wall, "wait_readable")
+        while not self._stopped(stop, max_ticks):
+            target = dl.next()
+            while True:  # wait for the deadline, reading what arrives meanwhile
+                now = wall.now()
+                if now >= target - SPIN_MARGIN_S:
+                    break
+                fds = svc.fds()
+                if fds and waitable:
+                    if wall.wait_readable(fds, target - SPIN_MARGIN_S):  # type: ignore[attr-defined]
+                        if svc.read_links(wall.now()) and lock is not None:
+                            lock.arrival(svc.fw.odom.wall_s, dl.t0_s)
+                else:
+                    wall.sleep_until(target - SPIN_MARGIN_S)
+            wall.sleep_until(target)
+            start = wall.now()
+            try:
+                svc.tick(start, start)
+            except Exception:
+                svc.counters.exceptions += 1
+                log.exception("tick failed")
+            end = wall.now()
+            self.stats.record(start - target, end - start)
+            dl.after_tick(end)
+            if lock is not None and (delta := lock.correction()) is not None:
+                _shift_grid(dl, delta, wall.now())
+
+    def run_vehicle_clock(self, stop: Any = None, max_ticks: int | None = None) -> None:
+        svc = self.host
+        wall = svc.wall
+        last_seq = svc.fw.odom_seq
+        last_wall_jobs = 0.0
+        waitable = hasattr(wall, "wait_readable")
+        while not self._stopped(stop, max_ticks):
+            fds = svc.fds()
+            if fds and waitable:
+                wall.wait_readable(fds, wall.now() + VEHICLE_POLL_S)  # type: ignore[attr-defined]
+            else:
+                wall.sleep_until(wall.now() + 0.001)
+            now = wall.now()
+            try:
+                svc.read_links(now)
+                if svc.fw.odom_seq != last_seq:
+                    last_seq = svc.fw.odom_seq
+                    t0 = time.perf_counter()
+                    svc.step(svc.fw.odom.t_s, now)
+                    self.stats.record(0.0, time.perf_counter() - t0)
+                    last_wall_jobs = now
+                elif now - last_wall_jobs > WALL_JOBS_S:
+                    last_wall_jobs = now
+                    svc.step(math.nan, now, loop_jobs=False)
+            except Exception:
+                svc.counters.exceptions += 1
+                log.exception("tick failed")

@@ -1,5 +1,8 @@
 """The loop's periodic jobs in one table, ArduPilot SCHED_TASK style: (job, rate, budget).
 
+The table names each job by reference (`jobs.job_control`), so a search for a job's name
+finds the one place that schedules it; `Jobs` says what the table needs of its owner.
+
 `rate_hz = 0` means every control tick. Jobs on the WALL clock keep ground-station timing
 (heartbeats, protocol timeouts) real even when the control loop follows the firmware's clock.
 A job that takes longer than its budget is counted, never skipped or retried.
@@ -10,27 +13,44 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 LOOP, WALL = "loop", "wall"
 
 
+Job = Callable[[float, float], None]  # fn(loop_s, wall_s)
+
+
 @dataclass(frozen=True, slots=True)
 class Task:
-    name: str
+    name: str  # for reports
+    job: Job
     rate_hz: float  # 0: every tick
     budget_us: int
     clock: str = WALL
 
 
-# The one table. The service binds each name to its method `job_<name>`.
-SCHEDULE: tuple[Task, ...] = (
-    Task("control", 0, 1000, LOOP),  # controller step on the latest odometry, setpoint out
-    Task("telemetry", 50, 1000),  # each GCS stream at its own interval
-    Task("protocols", 20, 500),  # mission/parameter retries and timeouts
-    Task("failsafes", 10, 200),  # odometry timeout, ground station lost
-    Task("vehicle_upkeep", 2, 500),  # companion heartbeat, firmware arm/mode, streams
-    Task("loop_report", 0.1, 500),  # loop statistics log line
-)
+class Jobs(Protocol):
+    """What the table schedules (the service implements it)."""
+
+    def job_control(self, loop_s: float, wall_s: float) -> None: ...
+    def job_telemetry(self, loop_s: float, wall_s: float) -> None: ...
+    def job_protocols(self, loop_s: float, wall_s: float) -> None: ...
+    def job_failsafes(self, loop_s: float, wall_s: float) -> None: ...
+    def job_vehicle_upkeep(self, loop_s: float, wall_s: float) -> None: ...
+    def job_loop_report(self, loop_s: float, wall_s: float) -> None: ...
+
+
+def schedule(j: Jobs) -> tuple[Task, ...]:
+    """The one table, bound to its owner's jobs."""
+    return (
+        Task("control", j.job_control, 0, 1000, LOOP),  # controller step, setpoint out
+        Task("telemetry", j.job_telemetry, 50, 1000),  # each GCS stream at its own interval
+        Task("protocols", j.job_protocols, 20, 500),  # mission/parameter retries, timeouts
+        Task("failsafes", j.job_failsafes, 10, 200),  # odometry timeout, ground station lost
+        Task("vehicle_upkeep", j.job_vehicle_upkeep, 2, 500),  # companion heartbeat, arm/mode
+        Task("loop_report", j.job_loop_report, 0.1, 500),  # loop statistics log line
+    )
 
 
 @dataclass(slots=True)
@@ -49,9 +69,9 @@ class Scheduler:
     entries: list[_Entry] = field(default_factory=list)
 
     @classmethod
-    def bind(cls, owner: object, table: tuple[Task, ...] = SCHEDULE) -> Scheduler:
-        return cls([_Entry(t, getattr(owner, f"job_{t.name}"),
-                           1.0 / t.rate_hz if t.rate_hz > 0.0 else 0.0) for t in table])
+    def of(cls, table: tuple[Task, ...]) -> Scheduler:
+        return cls([_Entry(t, t.job, 1.0 / t.rate_hz if t.rate_hz > 0.0 else 0.0)
+                    for t in table])
 
     def run(self, loop_s: float, wall_s: float, loop_jobs: bool = True) -> None:
         """Run every job that is due; fn(loop_s, wall_s). loop_jobs=False runs only the

@@ -1,0 +1,287 @@
+"""The service's driving state as an explicit state machine (pure: no sockets, no clocks).
+
+The state has four orthogonal regions, each one enum; `TABLE` maps (region state, event) to a
+`Step`: the region's next state and the name of the action the service must take, or a
+refusal (the text the operator is told). An event goes to every region: if any region refuses
+it, nothing changes and the first refusal (in `REGIONS` order) is the answer; otherwise each
+region that has a row for it moves, and a region without a row ignores the event.
+
+- `Phase`: where the mission is (none, not started, under way, complete) and whether AUTO
+  drives it. "Under way" means the controller has been stepped since its last reset, so AUTO
+  after HOLD resumes instead of starting over; the `*_STALE` phases are under way with a
+  firmware that restarted since, whose time base the controller state no longer fits, so the
+  next AUTO starts again at the current item.
+- `Engagement`: whether the operator armed the vehicle.
+- `Odometry`: whether the firmware's samples stopped coming (the odometry failsafe).
+- `Stop`: which non-AUTO mode the operator chose (HOLD or GUIDED: both stand still).
+
+The mode reported to ground stations, `driving` and the rest are read from these states.
+
+Extending: engagement states for an autopilot that answers asynchronously are new members of
+`Engagement` and new rows, e.g. ARMING (an arm request pending: (DISARMED, ARM) -> ARMING
+"request_arm", (ARMING, FW_ARMED) -> WAIT_GUIDED, (ARMING, DROP_ARM) -> DISARMED),
+WAIT_GUIDED ((WAIT_GUIDED, FW_GUIDED) -> ARMED) and OVERRIDDEN (a pilot took the autopilot out
+of GUIDED: (ARMED, FW_LEFT_GUIDED) -> OVERRIDDEN, (OVERRIDDEN, FW_GUIDED) -> ARMED), with
+`driving` still "ARMED and an AUTO phase". Nothing else in this module changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+from vfo_rt.mavlink import modes
+
+
+class Phase(Enum):
+    NO_MISSION = "no mission"
+    READY = "ready"  # a mission, not started (controller reset)
+    PAUSED = "paused"  # under way, not in AUTO
+    STALE = "paused, firmware restarted since"
+    DONE = "complete"
+    DONE_STALE = "complete, firmware restarted since"
+    AUTO_READY = "AUTO, not started"  # started by the first controller step
+    AUTO_LIVE = "AUTO, under way"
+    AUTO_STALE = "AUTO, under way, firmware restarted since"
+
+
+class Engagement(Enum):
+    DISARMED = "disarmed"
+    ARMED = "armed"
+
+
+class Odometry(Enum):
+    OK = "odometry ok"
+    LOST = "odometry lost"
+
+
+class Stop(Enum):
+    HOLD = "HOLD"
+    GUIDED = "GUIDED"
+
+
+State = Phase | Engagement | Odometry | Stop
+REGIONS: tuple[type[Enum], ...] = (Phase, Engagement, Odometry, Stop)
+
+
+class Event(Enum):
+    ARM = "arm"
+    DISARM = "disarm"  # by the operator
+    DROP_ARM = "drop arm"  # the firmware disarmed, refused to engage, or restarted (if armed)
+    SET_AUTO = "set AUTO"
+    SET_HOLD = "set HOLD"
+    SET_GUIDED = "set GUIDED"
+    STOP = "stop"  # a failsafe or the firmware leaving GUIDED: AUTO -> HOLD, said aloud
+    MISSION_START = "mission start"
+    SET_CURRENT = "set current item"
+    NEW_MISSION = "new controller"  # a mission installed from its start (not carried over)
+    CLEAR = "clear mission"
+    STEPPED = "controller stepped"
+    COMPLETED = "mission complete"
+    FW_RESTARTED = "firmware restarted"
+    ODOM_LOST = "odometry lost"
+    ODOM_BACK = "odometry back"
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    to: State | None = None  # None: the state stays (an action, or a refusal)
+    action: str | None = None
+    refuse: str | None = None  # the answer to an event this state does not take
+
+
+# Actions (what the service does; see Service._act):
+# start_current: restart the controller at the current item, announce "mission started"
+# start_at: restart at the item the command names; restart: restart at way-point 1
+# resume: announce resuming (after any accepted SET_AUTO the service also asks the firmware
+#   for GUIDED again if it left GUIDED by itself)
+# hold: leave AUTO (said aloud for STOP); reset_to / jump_to: make an item current with the
+#   controller reset / keeping its time (under way); complete: mission-complete report
+# arm / disarm: engage / disengage the firmware; odom_lost / odom_back: the failsafe
+P, E, OD, S, V = Phase, Engagement, Odometry, Stop, Event
+_HOLD = Step(P.READY, "hold")
+TABLE: dict[tuple[State, Event], Step] = {
+    # ---- Phase: no mission
+    (P.NO_MISSION, V.SET_AUTO): Step(refuse="AUTO: no mission"),
+    (P.NO_MISSION, V.MISSION_START): Step(refuse="Mission start: no mission"),
+    (P.NO_MISSION, V.SET_CURRENT): Step(refuse="Set current: no mission"),
+    (P.NO_MISSION, V.NEW_MISSION): Step(P.READY),
+    (P.NO_MISSION, V.CLEAR): Step(P.NO_MISSION),
+    # ---- Phase: a mission, not started
+    (P.READY, V.SET_AUTO): Step(P.AUTO_READY, "start_current"),
+    (P.READY, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.READY, V.SET_CURRENT): Step(P.READY, "reset_to"),
+    (P.READY, V.NEW_MISSION): Step(P.READY),
+    (P.READY, V.CLEAR): Step(P.NO_MISSION),
+    # ---- Phase: under way, stopped
+    (P.PAUSED, V.SET_AUTO): Step(P.AUTO_LIVE, "resume"),
+    (P.PAUSED, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.PAUSED, V.SET_CURRENT): Step(P.PAUSED, "jump_to"),
+    (P.PAUSED, V.CLEAR): Step(P.NO_MISSION),
+    (P.PAUSED, V.FW_RESTARTED): Step(P.STALE),
+    (P.STALE, V.SET_AUTO): Step(P.AUTO_READY, "start_current"),
+    (P.STALE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.STALE, V.SET_CURRENT): Step(P.STALE, "jump_to"),
+    (P.STALE, V.CLEAR): Step(P.NO_MISSION),
+    # ---- Phase: complete
+    (P.DONE, V.SET_AUTO): Step(P.AUTO_READY, "restart"),
+    (P.DONE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.DONE, V.SET_CURRENT): Step(P.PAUSED, "jump_to"),
+    (P.DONE, V.NEW_MISSION): Step(P.READY),
+    (P.DONE, V.CLEAR): Step(P.NO_MISSION),
+    (P.DONE, V.FW_RESTARTED): Step(P.DONE_STALE),
+    (P.DONE_STALE, V.SET_AUTO): Step(P.AUTO_READY, "restart"),
+    (P.DONE_STALE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.DONE_STALE, V.SET_CURRENT): Step(P.STALE, "jump_to"),
+    (P.DONE_STALE, V.NEW_MISSION): Step(P.READY),
+    (P.DONE_STALE, V.CLEAR): Step(P.NO_MISSION),
+    # ---- Phase: AUTO, not started (driving waits for arming and odometry)
+    (P.AUTO_READY, V.SET_AUTO): Step(),  # already in AUTO
+    (P.AUTO_READY, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.AUTO_READY, V.SET_CURRENT): Step(P.AUTO_READY, "reset_to"),
+    (P.AUTO_READY, V.NEW_MISSION): Step(P.AUTO_READY),
+    (P.AUTO_READY, V.STEPPED): Step(P.AUTO_LIVE),
+    (P.AUTO_READY, V.SET_HOLD): _HOLD,
+    (P.AUTO_READY, V.SET_GUIDED): _HOLD,
+    (P.AUTO_READY, V.STOP): _HOLD,
+    (P.AUTO_READY, V.DISARM): _HOLD,
+    (P.AUTO_READY, V.DROP_ARM): _HOLD,
+    (P.AUTO_READY, V.CLEAR): Step(P.NO_MISSION, "hold"),
+    # ---- Phase: AUTO, under way
+    (P.AUTO_LIVE, V.SET_AUTO): Step(),  # already in AUTO
+    (P.AUTO_LIVE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.AUTO_LIVE, V.SET_CURRENT): Step(P.AUTO_LIVE, "jump_to"),
+    (P.AUTO_LIVE, V.COMPLETED): Step(P.DONE, "complete"),
+    (P.AUTO_LIVE, V.FW_RESTARTED): Step(P.AUTO_STALE),
+    (P.AUTO_LIVE, V.SET_HOLD): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.SET_GUIDED): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.STOP): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.DISARM): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.DROP_ARM): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.CLEAR): Step(P.NO_MISSION, "hold"),
+    (P.AUTO_STALE, V.SET_AUTO): Step(),  # already in AUTO
+    (P.AUTO_STALE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
+    (P.AUTO_STALE, V.SET_CURRENT): Step(P.AUTO_STALE, "jump_to"),
+    (P.AUTO_STALE, V.COMPLETED): Step(P.DONE_STALE, "complete"),
+    (P.AUTO_STALE, V.SET_HOLD): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.SET_GUIDED): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.STOP): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.DISARM): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.DROP_ARM): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.CLEAR): Step(P.NO_MISSION, "hold"),
+    # ---- Engagement
+    (E.DISARMED, V.ARM): Step(E.ARMED, "arm"),
+    (E.DISARMED, V.DISARM): Step(action="disarm"),  # a firmware a previous run left armed
+    (E.DISARMED, V.MISSION_START): Step(refuse="Mission start: not armed"),
+    (E.DISARMED, V.DROP_ARM): Step(refuse="not armed"),  # nothing to drop: no stop either
+    (E.ARMED, V.ARM): Step(),  # already armed
+    (E.ARMED, V.DISARM): Step(E.DISARMED, "disarm"),
+    (E.ARMED, V.DROP_ARM): Step(E.DISARMED, "disarm"),
+    # ---- Odometry
+    (OD.OK, V.ODOM_LOST): Step(OD.LOST, "odom_lost"),
+    (OD.LOST, V.ODOM_BACK): Step(OD.OK, "odom_back"),
+    # ---- Stop mode (leaving AUTO by anything but the operator's GUIDED shows HOLD)
+    (S.HOLD, V.SET_GUIDED): Step(S.GUIDED),
+    (S.GUIDED, V.SET_HOLD): Step(S.HOLD),
+    (S.GUIDED, V.SET_AUTO): Step(S.HOLD),
+    (S.GUIDED, V.MISSION_START): Step(S.HOLD),
+}
+del P, E, OD, S, V
+
+AUTO_PHASES = frozenset({Phase.AUTO_READY, Phase.AUTO_LIVE, Phase.AUTO_STALE})
+UNDER_WAY = frozenset({Phase.PAUSED, Phase.STALE, Phase.AUTO_LIVE, Phase.AUTO_STALE})
+STEPPED_PHASES = UNDER_WAY | {Phase.DONE, Phase.DONE_STALE}  # controller stepped since reset
+DONE_PHASES = frozenset({Phase.DONE, Phase.DONE_STALE})
+
+
+class Refused(Exception):
+    """An event the current state does not take; str() is the operator's answer."""
+
+
+class Driving:
+    """The current state of each region; handle() applies the table."""
+
+    def __init__(self) -> None:
+        self.phase = Phase.NO_MISSION
+        self.engagement = Engagement.DISARMED
+        self.odometry = Odometry.OK
+        self.stop = Stop.HOLD
+
+    @property
+    def states(self) -> tuple[Phase, Engagement, Odometry, Stop]:
+        return self.phase, self.engagement, self.odometry, self.stop
+
+    def refusal(self, event: Event) -> str | None:
+        """The answer if the current state refuses `event` (first region first), else None."""
+        for s in self.states:
+            step = TABLE.get((s, event))
+            if step is not None and step.refuse is not None:
+                return step.refuse
+        return None
+
+    def handle(self, event: Event) -> list[str]:
+        """Apply `event`; the actions to take, in region order. Raises Refused."""
+        steps = [TABLE.get((s, event)) for s in self.states]
+        for step in steps:
+            if step is not None and step.refuse is not None:
+                raise Refused(step.refuse)
+        actions = []
+        for step in steps:
+            if step is None:
+                continue
+            if step.to is not None:
+                self._enter(step.to)
+            if step.action is not None:
+                actions.append(step.action)
+        return actions
+
+    def _enter(self, s: State) -> None:
+        if isinstance(s, Phase):
+            self.phase = s
+        elif isinstance(s, Engagement):
+            self.engagement = s
+        elif isinstance(s, Odometry):
+            self.odometry = s
+        else:
+            self.stop = s
+
+    # ---- what the rest of the service reads
+    @property
+    def armed(self) -> bool:
+        return self.engagement is Engagement.ARMED
+
+    @property
+    def auto(self) -> bool:
+        return self.phase in AUTO_PHASES
+
+    @property
+    def mode(self) -> int:
+        if self.phase in AUTO_PHASES:
+            return modes.AUTO
+        return modes.GUIDED if self.stop is Stop.GUIDED else modes.HOLD
+
+    @property
+    def driving(self) -> bool:
+        return self.engagement is Engagement.ARMED and self.phase in AUTO_PHASES
+
+    @property
+    def has_mission(self) -> bool:
+        return self.phase is not Phase.NO_MISSION
+
+    @property
+    def mission_done(self) -> bool:
+        return self.phase in DONE_PHASES
+
+    @property
+    def stepped(self) -> bool:
+        """The controller has been stepped since its last reset."""
+        return self.phase in STEPPED_PHASES
+
+    @property
+    def under_way(self) -> bool:
+        """A mission is driving, or paused in HOLD / by an odometry gap."""
+        return self.phase in UNDER_WAY
+
+    @property
+    def odom_lost(self) -> bool:
+        return self.odometry is Odometry.LOST
