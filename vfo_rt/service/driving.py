@@ -201,11 +201,14 @@ class Refused(Exception):
 class Driving:
     """The current state of each region; handle() applies the table."""
 
-    def __init__(self) -> None:
+    def __init__(self, *states: State) -> None:
+        """At start: no mission, disarmed, odometry ok, HOLD; `states` overrides regions."""
         self.phase = Phase.NO_MISSION
         self.engagement = Engagement.DISARMED
         self.odometry = Odometry.OK
         self.stop = Stop.HOLD
+        for s in states:
+            self._enter(s)
 
     @property
     def states(self) -> tuple[Phase, Engagement, Odometry, Stop]:
