@@ -24,8 +24,10 @@ log = logging.getLogger("vfo_rt.service.loop")
 
 
 class _Firmware(Protocol):
-    odom_seq: int  # counts new samples
-    odom: Any  # the newest sample (t_s: firmware time, wall_s: arrival) or None
+    @property
+    def odom_seq(self) -> int: ...  # counts new samples
+    @property
+    def odom(self) -> Any: ...  # the newest sample (t_s: firmware time, wall_s: arrival) or None
 
 
 class _Counters(Protocol):
@@ -36,10 +38,14 @@ class _Counters(Protocol):
 class Host(Protocol):
     """What a loop drives (the service)."""
 
-    wall: Clock
-    rate_hz: float
-    counters: _Counters
-    fw: _Firmware
+    @property
+    def wall(self) -> Clock: ...
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def counters(self) -> _Counters: ...
+    @property
+    def fw(self) -> _Firmware: ...
 
     def fds(self) -> list[int]: ...
     def read_links(self, wall_s: float) -> bool: ...

@@ -98,8 +98,9 @@ class Router:
             return  # our own messages echoed back
         self.counters.gcs_msgs += 1
         self.peer_link[src] = link
-        rule = self._rules.get(t, False)
-        if rule is False:
+        if t in self._rules:
+            rule = self._rules[t]
+        else:
             rule = self._rules[t] = rule_for(t)
         if rule is None:
             return
