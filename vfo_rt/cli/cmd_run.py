@@ -16,6 +16,10 @@ if TYPE_CHECKING:
     from vfo_rt.service.service import Service
 
 
+# Time, level, source, text: the journal adds its own time stamp, a file keeps this one.
+LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+
+
 def _default_state_dir() -> Path:
     from vfo_rt.service.service import default_state_dir
 
@@ -124,7 +128,7 @@ def _lock_state(args: argparse.Namespace) -> StateDirLock | None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+                        format=LOG_FORMAT, stream=sys.stderr)
     from vfo_rt.io.lock import StateDirBusy
 
     try:
@@ -167,6 +171,7 @@ def _run_locked(args: argparse.Namespace) -> int:
         svc.run(stop)
     finally:
         svc.close()
+    logging.getLogger("vfo_rt.run").info("stopped after %d ticks", svc.counters.ticks)
     return 0
 
 

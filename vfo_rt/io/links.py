@@ -28,6 +28,7 @@ bogus frame may swallow the valid frame that follows (UDP is safe: we resync per
 from __future__ import annotations
 
 import errno
+import logging
 import os
 import select
 import socket
@@ -43,6 +44,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from vfo_rt.mavlink import signing as _signing
 
 MAVLinkMessage = mavlink.MAVLink_message
+log = logging.getLogger("vfo_rt.io.links")
 
 RECONNECT_S = 0.5  # retry interval for tcp clients and serial devices
 CONNECT_TIMEOUT_S = 3.0  # a SYN nobody answers would otherwise hang in the kernel for ~2 min
@@ -67,6 +69,18 @@ class LinkStats:
     tx_dropped: int = 0  # messages that reached no destination (down, OS buffer full, no peer)
     reconnects: int = 0  # (re)connections after the first one
     io_errors: int = 0  # OS errors other than "would block"
+
+
+class LinkOpenError(OSError):
+    """A server link could not bind: the OS error with the link's URL (still an OSError)."""
+
+    def __init__(self, url: str, exc: OSError) -> None:
+        super().__init__(exc.errno, exc.strerror)
+        self.url = url
+        self.text = f"link {url}: cannot bind: {exc}"
+
+    def __str__(self) -> str:
+        return self.text
 
 
 class MAVLink(mavlink.MAVLink):
@@ -177,6 +191,9 @@ class Link:
         self._to: Any = None  # the one peer the frame being sent goes to (None: all)
         self._announce = False
         self._rxview = memoryview(bytearray(RX_CHUNK))  # reused by every read: no per-poll alloc
+        # The log tells each change of state once, never each retry: reasons told while down.
+        self._told: set[str] = set()
+        self._down_since: float | None = None  # time.monotonic() when it went down
 
     # --- public API ------------------------------------------------------------------------------
     def fileno(self) -> int | None:
@@ -296,6 +313,8 @@ class Link:
     def _connected_now(self) -> None:
         if self._ever_connected:
             self.stats.reconnects += 1
+        if self._down_since is not None or not self._ever_connected:
+            self._tell_up()
         self._ever_connected = True
         self.connected = True
         self._announce = True  # on_connect fires at the end of poll(), once per poll
@@ -307,6 +326,16 @@ class Link:
     def _error(self, exc: BaseException | str) -> None:
         self.stats.io_errors += 1
         self.last_error = str(exc)
+
+    # --- the log: state changes, once each -------------------------------------------------------
+    def _tell_up(self) -> None:
+        """Stream links (tcp client, serial) only: the server links tell their peers."""
+
+    def _tell_once(self, level: int, what: str) -> None:
+        """Log `what` about this link unless it was said already in this episode."""
+        if what not in self._told:
+            self._told.add(what)
+            log.log(level, "link %s: %s", self.url, what)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -362,10 +391,31 @@ class _RetryingStreamLink(Link):
             return False
 
     def _lost(self, why: BaseException | str) -> None:
+        was_up = self.connected
         self._error(why)
         self._close_transport()
         self.connected = False
         self._next_try = self._now + RECONNECT_S
+        self._tell_down(str(why), was_up)
+
+    def _tell_down(self, why: str, was_up: bool) -> None:
+        if was_up or self._down_since is None:  # lost, or the first attempt failed
+            self._told = {why}
+            self._down_since = time.monotonic()
+            log.warning("link %s: %s (%s); retrying every %g s", self.url,
+                        "lost" if was_up else "cannot connect", why, RECONNECT_S)
+        elif why not in self._told:  # a new reason while down: said once, like the first
+            self._told.add(why)
+            log.info("link %s: still down (%s)", self.url, why)
+
+    def _tell_up(self) -> None:
+        since, self._down_since = self._down_since, None
+        self._told.clear()
+        if since is None:
+            log.info("link %s: connected", self.url)
+        else:
+            word = "back" if self._ever_connected else "connected"
+            log.info("link %s: %s after %.1f s", self.url, word, time.monotonic() - since)
 
     def _progress_connect(self, now_s: float) -> bool:
         """Advance (re)connection; True when self._st is usable now."""
@@ -395,7 +445,7 @@ class TcpClientLink(_RetryingStreamLink):
         self._connect_deadline = None
         err = s.connect_ex(self._addr)
         if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
-            self._lost(os.strerror(err))
+            self._lost(OSError(err, os.strerror(err)))
 
     def _progress_connect(self, now_s: float) -> bool:
         if self._sock is None:
@@ -414,11 +464,11 @@ class TcpClientLink(_RetryingStreamLink):
             return False
         if not writable:
             if now_s > self._connect_deadline:
-                self._lost("connect timed out")
+                self._lost(f"no answer within {CONNECT_TIMEOUT_S:g} s")
             return False
         err = s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
         if err:
-            self._lost(os.strerror(err))
+            self._lost(OSError(err, os.strerror(err)))
             return False
         try:
             # Linux "self-connect": with no listener on a port inside the ephemeral range, the
@@ -474,6 +524,7 @@ class SerialLink(_RetryingStreamLink):
                 ser.close()
             self._error(e)
             self._next_try = now_s + RECONNECT_S
+            self._tell_down(str(e), False)
             return False
         self._ser = ser
         _reset_parser(self.mav)
@@ -512,9 +563,9 @@ class TcpServerLink(Link):
             ls.bind(addr)
             ls.listen(TCP_MAX_CLIENTS)
             ls.setblocking(False)
-        except OSError:
+        except OSError as exc:
             ls.close()
-            raise
+            raise LinkOpenError(url, exc) from exc
         self._listener = ls
         self.local_address = ls.getsockname()
         self._clients: dict[int, _Stream] = {}  # fd -> stream
@@ -568,6 +619,7 @@ class TcpServerLink(Link):
             if len(self._clients) >= TCP_MAX_CLIENTS:
                 s.close()
                 self._error(f"refused {peer}: {TCP_MAX_CLIENTS} clients already")
+                log.warning("link %s: %s", self.url, self.last_error)
                 continue
             s.setblocking(False)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -576,6 +628,7 @@ class TcpServerLink(Link):
             if self._ep is not None:
                 self._ep.register(s.fileno(), select.EPOLLIN)
             self._connected_now()
+            log.info("link %s: client %s connected", self.url, _addr(peer))
             self._joined(peer)
 
     def _read_client(self, fd: int, st: _Stream, budget: int, out: list[MAVLinkMessage]) -> int:
@@ -611,6 +664,9 @@ class TcpServerLink(Link):
                 pass  # already gone from the set
         st.obj.close()
         self.connected = bool(self._clients)
+        if not self._closed:
+            log.info("link %s: client %s gone%s", self.url, _addr(st.peer),
+                     f" ({why})" if why is not None else "")
 
     def _write(self, data: bytes, to: Any = None) -> bool:
         ok = False
@@ -657,9 +713,9 @@ class UdpLink(Link):
             wildcard = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
             s.bind(addr if listen else wildcard)  # udpout binds too, so recv works before a send
             s.setblocking(False)
-        except OSError:
+        except OSError as exc:
             s.close()
-            raise
+            raise LinkOpenError(url, exc) from exc
         self._sock = s
         self.local_address = s.getsockname()
         self._dest = addr
@@ -688,8 +744,12 @@ class UdpLink(Link):
                 break
             except OSError as e:  # e.g. ICMP unreachable reported late: UDP has no "down"
                 self._error(e)
+                self._tell_once(logging.WARNING, f"{e} (nobody listening?); said once until "
+                                "a datagram arrives")
                 break
             total += n
+            if self._told:
+                self._told.clear()
             if self.listen:
                 last = peers.get(peer)
                 if last is None or now_s - last > UDP_PEER_TTL_S:
@@ -706,6 +766,7 @@ class UdpLink(Link):
             if joined:
                 self._connected_now()
                 for peer in joined:
+                    log.info("link %s: peer %s heard", self.url, _addr(peer))
                     self._joined(peer)
 
     def _expire(self, now_s: float) -> None:
@@ -713,6 +774,7 @@ class UdpLink(Link):
         self._next_expiry = now_s + 1.0
         for a in [a for a, t in self._peers.items() if now_s - t > UDP_PEER_TTL_S]:
             del self._peers[a]
+            log.info("link %s: peer %s silent for %g s", self.url, _addr(a), UDP_PEER_TTL_S)
         self.connected = bool(self._peers)
 
     def _write(self, data: bytes, to: Any = None) -> bool:
@@ -737,6 +799,8 @@ class UdpLink(Link):
             return False
         except OSError as e:
             self._error(e)
+            self._tell_once(logging.WARNING, f"sending to {_addr(addr)}: {e}; said once until "
+                            "a datagram arrives")
             return False
 
     def _close_transport(self) -> None:
@@ -744,6 +808,13 @@ class UdpLink(Link):
 
 
 # ------------------------------------------------------------------------------------------------
+def _addr(peer: Any) -> str:
+    """host:port of a socket address, for the log."""
+    if isinstance(peer, tuple) and len(peer) >= 2:
+        return f"[{peer[0]}]:{peer[1]}" if ":" in str(peer[0]) else f"{peer[0]}:{peer[1]}"
+    return str(peer)
+
+
 def _bad(url: str, why: str) -> ValueError:
     return ValueError(f"bad link URL {url!r}: {why}; accepted forms: {FORMS}")
 
@@ -797,8 +868,9 @@ def _serial_target(url: str, baud: int) -> tuple[str, int]:
 
 
 def open_link(url: str, *, source_system: int, source_component: int, baud: int = 115200) -> Link:
-    """Open a link from a pymavlink-style URL. Raises ValueError for a malformed URL and OSError
-    when a server (tcpin/udpin) cannot bind; tcp clients and serial devices retry instead."""
+    """Open a link from a pymavlink-style URL. Raises ValueError for a malformed URL and
+    LinkOpenError (an OSError naming the URL) when a server (tcpin/udpin) cannot bind; tcp
+    clients and serial devices retry instead (and log it, once per change)."""
     if not (0 <= source_system <= 255 and 0 <= source_component <= 255):
         raise ValueError("source_system and source_component must be 0..255")
     ids = (source_system, source_component)

@@ -24,6 +24,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.geo import valid_origin
+from vfo_rt.mavlink.other_controllers import OtherControllers
 from vfo_rt.mavlink.streams import Rates, StreamNegotiator
 
 ROVER_HOLD, ROVER_GUIDED = 4, 15
@@ -93,10 +94,12 @@ class FirmwareSide:
         self._restart_streams = False  # the firmware rebooted: negotiate again at upkeep
         self._origin_tries = 0
         self._next_origin_s: float | None = None
+        self.others = OtherControllers(sysid, fw_sysid)  # another controller on this firmware
 
     # ---- input -------------------------------------------------------------------------
     def handle(self, msg: Any, wall_s: float) -> bool:
         """Take one message from the firmware link. True when it produced a new odometry sample."""
+        self.others.see(msg, wall_s)
         if msg.get_srcSystem() != self.fw_sysid:
             return False
         self._clock(wall_s)

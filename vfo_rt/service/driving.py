@@ -27,6 +27,7 @@ of GUIDED: (ARMED, FW_LEFT_GUIDED) -> OVERRIDDEN, (OVERRIDDEN, FW_GUIDED) -> ARM
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 
@@ -207,6 +208,8 @@ class Driving:
         self.engagement = Engagement.DISARMED
         self.odometry = Odometry.OK
         self.stop = Stop.HOLD
+        # Told every region change (before, after, event): the one place the log hears them.
+        self.on_change: Callable[[State, State, Event], None] | None = None
         for s in states:
             self._enter(s)
 
@@ -224,15 +227,18 @@ class Driving:
 
     def handle(self, event: Event) -> list[str]:
         """Apply `event`; the actions to take, in region order. Raises Refused."""
-        steps = [TABLE.get((s, event)) for s in self.states]
+        states = self.states
+        steps = [TABLE.get((s, event)) for s in states]
         for step in steps:
             if step is not None and step.refuse is not None:
                 raise Refused(step.refuse)
         actions = []
-        for step in steps:
+        for step, now in zip(steps, states):
             if step is None:
                 continue
             if step.to is not None:
+                if step.to is not now and self.on_change is not None:
+                    self.on_change(now, step.to, event)
                 self._enter(step.to)
             if step.action is not None:
                 actions.append(step.action)

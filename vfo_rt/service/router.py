@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink.types import Outgoing, Peer, statustext
+from vfo_rt.service.oplog import log_protocol
 
 log = logging.getLogger("vfo_rt.service.router")
 
@@ -87,6 +88,8 @@ class Router:
         self.gcs_seen_wall_s: float | None = None  # last GCS heartbeat
         self.gcs_lost = False
         self._rules: dict[str, Rule | None] = {}  # rule_for() per type seen
+        self._refused_told: set[int] = set()
+        self.debug = False  # -v: log each protocol message (vfo_rt.protocol)
 
     def handle(self, m: Any, link: Link, wall_s: float) -> None:
         t = m.get_type()
@@ -107,8 +110,14 @@ class Router:
         if rule.to == GCS_HEARTBEAT:
             self._heartbeat(m, wall_s)
             return
+        if self.debug:
+            log_protocol("from", f"{src[0]}/{src[1]} on {link.url}", m)
         if rule.writes and self.allow is not None and src[0] not in self.allow:
             self.counters.gcs_refused += 1
+            if src[0] not in self._refused_told:  # once per system, not per message
+                self._refused_told.add(src[0])
+                log.warning("ignoring writes (%s) from system %d on %s: not in --gcs-allow",
+                            t, src[0], link.url)
             return
         try:
             out = self.handlers[rule.to](m, wall_s)

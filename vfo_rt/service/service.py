@@ -28,9 +28,11 @@ from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionServer
 from vfo_rt.mavlink.param_server import ParamServer
 from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.types import Outgoing, Peer, statustext
 from vfo_rt.service.driving import Event
 from vfo_rt.service.loop import Loop
+from vfo_rt.service.oplog import log_protocol, log_statustexts, log_transition, state_log
 from vfo_rt.service.persistence import Persistence
 from vfo_rt.service.pilot import Pilot
 from vfo_rt.service.router import COMMANDS, COMPANION_COMPID, MISSIONS, PARAMS, Router
@@ -106,6 +108,10 @@ class Service(Pilot):
         Pilot.__init__(self, answer_always=config.clock == "vehicle")  # lockstep: every answer
         self._veh_connected = False
         self._veh_ever_connected = False
+        self._fw_state: tuple[bool, int | None] | None = None  # (armed, mode) last logged
+        self._debug = logging.getLogger("vfo_rt.protocol").isEnabledFor(logging.DEBUG)  # -v
+        self.router.debug = self._debug
+        self.drive.on_change = log_transition
         self.loop = Loop(self, config.phase_lock)
         self.stats = self.loop.stats  # the loop's timing figures
         self.streams = Streams(self, self.gcs, self.wall, self.stats)
@@ -171,6 +177,7 @@ class Service(Pilot):
         self._send_vehicle(self.fw.upkeep(wall_s))
         if self.fw.events:
             self._on_fw_events()
+        self._watch_firmware(wall_s)
         connected = self.vehicle.connected
         if self._veh_connected and not connected:
             # The odometry failsafe has stopped the controller; the firmware's guided timeout
@@ -181,13 +188,33 @@ class Service(Pilot):
             # No odometry: (re)ask for the streams, e.g. after the firmware restarted.
             self._send_vehicle(self.fw.stream_requests(self.rate_hz))
 
+    def _watch_firmware(self, wall_s: float) -> None:
+        """Log the firmware's own arming and mode when they change; say when another
+        controller commands it (once per episode, see mavlink.other_controllers)."""
+        fw = self.fw
+        state = (fw.fw_armed, fw.fw_mode)
+        if fw.fw_mode is not None and state != self._fw_state:
+            self._fw_state = state
+            state_log.info("firmware: %s, %s", "armed" if fw.fw_armed else "disarmed",
+                           modes.name(fw.fw_mode))
+        others = fw.others
+        others.expire(wall_s)
+        if others.reports:
+            for warn, text in others.reports:
+                self._outbox += statustext(SEV_WARN if warn else SEV_INFO, text)
+            others.reports.clear()
+
     def job_loop_report(self, loop_s: float, wall_s: float) -> None:
         t, c = time.monotonic(), time.process_time()
         t0, c0 = self._cpu_mark
         self._cpu_mark = (t, c)
         if t > t0:
             self.cpu_share = (c - c0) / (t - t0)
-        if self.counters.ticks > 0:
+        if self.fw.odom is None:
+            # No figures worth printing yet: the loop idles (or spins) without samples.
+            state = "link up, no odometry yet" if self.vehicle.connected else "link down"
+            log.info("waiting for the firmware at %s (%s)", self.vehicle.url, state)
+        elif self.stats.count > 0:  # not the first call, at the loop's start
             log.info("%s, cpu %.1f%%", self.stats.line(), 100 * self.cpu_share)
 
     # ---- parameters --------------------------------------------------------------------
@@ -213,7 +240,7 @@ class Service(Pilot):
         if self._veh_ever_connected:
             self._outbox += statustext(SEV_INFO, "Firmware link back")
         self._veh_ever_connected = self._veh_connected = True
-        log.info("firmware link up: requesting streams at %g Hz", self.rate_hz)
+        log.debug("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz))
 
     def _on_fw_events(self) -> None:
@@ -238,7 +265,10 @@ class Service(Pilot):
             return
         out = self._outbox[:]  # the router and the streams hold this list: empty it in place
         self._outbox.clear()
+        log_statustexts(out)  # the one place STATUSTEXTs leave: the log hears each of them
         for o in out:
+            if self._debug:
+                log_protocol("to", f"{o.dest[0]}/{o.dest[1]}" if o.dest else "all", o.msg)
             self.router.send(o)
 
     def read_links(self, wall_s: float) -> bool:
