@@ -111,7 +111,7 @@ class Router:
             self._heartbeat(m, wall_s)
             return
         if self.debug:
-            log_protocol("from", f"{src[0]}/{src[1]} on {link.url}", m)
+            log_protocol("from", f"{src[0]}/{src[1]} (via {link.url})", m)
         if rule.writes and self.allow is not None and src[0] not in self.allow:
             self.counters.gcs_refused += 1
             if src[0] not in self._refused_told:  # once per system, not per message
