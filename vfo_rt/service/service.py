@@ -23,12 +23,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from vfo_rt.io.clock import Clock, WallClock
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink import firmware_side as fwe
+from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionServer
 from vfo_rt.mavlink.param_server import ParamServer
 from vfo_rt.mavlink.params import ParamStore
-from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.types import Outgoing, Peer, statustext
 from vfo_rt.service.driving import Event
 from vfo_rt.service.loop import Loop
