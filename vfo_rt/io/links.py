@@ -342,6 +342,8 @@ class Link:
 class _RetryingStreamLink(Link):
     """A single stream that can go away and be re-established (tcp client, serial device)."""
 
+    _cannot = "cannot connect"  # the log's words for a failed attempt
+
     def __init__(self, url: str, source_system: int, source_component: int) -> None:
         super().__init__(url, source_system, source_component)
         self._st: _Stream | None = None
@@ -403,7 +405,7 @@ class _RetryingStreamLink(Link):
             self._told = {why}
             self._down_since = time.monotonic()
             log.warning("link %s: %s (%s); retrying every %g s", self.url,
-                        "lost" if was_up else "cannot connect", why, RECONNECT_S)
+                        "lost" if was_up else self._cannot, why, RECONNECT_S)
         elif why not in self._told:  # a new reason while down: said once, like the first
             self._told.add(why)
             log.info("link %s: still down (%s)", self.url, why)
@@ -497,6 +499,8 @@ class TcpClientLink(_RetryingStreamLink):
 class SerialLink(_RetryingStreamLink):
     """pyserial opens and configures the tty (O_NONBLOCK); I/O then goes straight to the fd,
     because pyserial's read() adds a select() per call and its write() spins on EAGAIN."""
+
+    _cannot = "cannot open"
 
     def __init__(
         self, url: str, device: str, baud: int, source_system: int, source_component: int

@@ -75,7 +75,7 @@ class Event(Enum):
     STOP = "stop"  # a failsafe or the firmware leaving GUIDED: AUTO -> HOLD, said aloud
     MISSION_START = "mission start"
     SET_CURRENT = "set current item"
-    NEW_MISSION = "new controller"  # a mission installed from its start (not carried over)
+    NEW_MISSION = "new mission"  # a mission installed from its start (not carried over)
     CLEAR = "clear mission"
     STEPPED = "controller stepped"
     COMPLETED = "mission complete"

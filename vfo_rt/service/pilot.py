@@ -28,6 +28,7 @@ from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
 from vfo_rt.service.driving import Driving, Event, Refused
+from vfo_rt.service.oplog import log_protocol
 from vfo_rt.service.streams import Streams
 
 log = logging.getLogger("vfo_rt.service.pilot")
@@ -49,6 +50,7 @@ class Pilot:
     counters: Any
     odom_age: Any  # deque[float]
     _outbox: list[Outgoing]
+    _debug: bool  # -v: protocol detail (vfo_rt.protocol)
     _control_log: IO[str] | None
 
     def __init__(self, answer_always: bool) -> None:
@@ -397,5 +399,8 @@ class Pilot:
         return self.route.plan.waypoints[segment - 1].seq
 
     def _send_vehicle(self, msgs: list[Any]) -> None:
+        """Commands and stream requests to the firmware (setpoints go straight out)."""
         for m in msgs:
+            if self._debug:
+                log_protocol("to firmware", self.vehicle.url, m)
             self.vehicle.send(m)

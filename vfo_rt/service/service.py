@@ -90,6 +90,7 @@ class Service(Pilot):
         self.wall = wall or WallClock()
         self.clock = clock or self.wall
         self.counters = Counters()
+        self._debug = logging.getLogger("vfo_rt.protocol").isEnabledFor(logging.DEBUG)  # -v
         self.params = ParamStore()
         self.persist = Persistence(config.state_dir)
         self.persist.load_params(self.params)
@@ -109,7 +110,6 @@ class Service(Pilot):
         self._veh_connected = False
         self._veh_ever_connected = False
         self._fw_state: tuple[bool, int | None] | None = None  # (armed, mode) last logged
-        self._debug = logging.getLogger("vfo_rt.protocol").isEnabledFor(logging.DEBUG)  # -v
         self.router.debug = self._debug
         self.drive.on_change = log_transition
         self.loop = Loop(self, config.phase_lock)
@@ -275,9 +275,12 @@ class Service(Pilot):
         """Drain every link (bounded) and dispatch. True when a new odometry sample came."""
         new_odom = False
         fw = self.fw
+        debug = self._debug
         for m in self.vehicle.poll(wall_s):
             if fw.handle(m, wall_s):
                 new_odom = True
+            if debug:
+                log_protocol("from firmware", f"{m.get_srcSystem()}/{m.get_srcComponent()}", m)
         if fw.events:
             self._on_fw_events()
         if fw.statustexts:
