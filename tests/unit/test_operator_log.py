@@ -65,7 +65,9 @@ def test_verbose_adds_each_mission_transfer_step(caplog):
     r = Rig()  # -v is read when the service starts
     r.tick(5)
     assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
-    steps = messages(caplog, "vfo_rt.protocol")
+    steps = [s for s in messages(caplog, "vfo_rt.protocol") if " firmware " not in s]
+    assert any(s.startswith("to firmware (fake:): COMMAND_LONG") for s in
+               messages(caplog, "vfo_rt.protocol"))  # the stream requests
     assert steps[0].startswith("from 255/190 (via fake:): MISSION_COUNT")
     assert sum("MISSION_REQUEST_INT" in s for s in steps) == len(sim_a())
     assert sum(": MISSION_ITEM_INT" in s for s in steps) == len(sim_a())

@@ -402,5 +402,5 @@ class Pilot:
         """Commands and stream requests to the firmware (setpoints go straight out)."""
         for m in msgs:
             if self._debug:
-                log_protocol("to firmware", self.vehicle.url, m)
+                log_protocol("to", f"firmware ({self.vehicle.url})", m)
             self.vehicle.send(m)

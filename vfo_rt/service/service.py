@@ -268,7 +268,7 @@ class Service(Pilot):
         log_statustexts(out)  # the one place STATUSTEXTs leave: the log hears each of them
         for o in out:
             if self._debug:
-                log_protocol("to", f"{o.dest[0]}/{o.dest[1]}" if o.dest else "all", o.msg)
+                log_protocol("to", f"{o.dest[0]}/{o.dest[1]}" if o.dest else "every ground station", o.msg)
             self.router.send(o)
 
     def read_links(self, wall_s: float) -> bool:
@@ -280,7 +280,7 @@ class Service(Pilot):
             if fw.handle(m, wall_s):
                 new_odom = True
             if debug:
-                log_protocol("from firmware", f"{m.get_srcSystem()}/{m.get_srcComponent()}", m)
+                log_protocol("from", f"firmware {m.get_srcSystem()}/{m.get_srcComponent()}", m)
         if fw.events:
             self._on_fw_events()
         if fw.statustexts:
