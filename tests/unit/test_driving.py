@@ -89,7 +89,9 @@ def test_a_drive_through_the_states() -> None:
     assert (d.mode, d.armed, d.driving, d.has_mission) == (modes.HOLD, False, False, False)
     d.handle(Event.NEW_MISSION)
     assert d.phase is Phase.READY and d.has_mission and not d.stepped
-    assert d.handle(Event.ARM) == ["arm"] and d.armed
+    assert d.handle(Event.ARM) == ["request_arm"] and not d.armed
+    assert d.engagement is Engagement.ARMING
+    assert d.handle(Event.FW_ENGAGED) == ["engaged"] and d.armed
     assert d.handle(Event.SET_AUTO) == ["start_current"]
     assert d.mode == modes.AUTO and d.driving and not d.under_way
     d.handle(Event.STEPPED)
@@ -107,6 +109,7 @@ def test_a_drive_through_the_states() -> None:
     with pytest.raises(Refused):
         d.handle(Event.DROP_ARM)  # nothing left to drop
     d.handle(Event.ARM)
+    d.handle(Event.FW_ENGAGED)
     assert d.handle(Event.SET_AUTO) == ["start_current"] and d.phase is Phase.AUTO_READY
     d.handle(Event.STEPPED)
     assert d.handle(Event.COMPLETED) == ["complete"]
@@ -126,3 +129,35 @@ def test_guided_is_kept_until_auto() -> None:
     d.handle(Event.STOP)  # a failsafe leaves AUTO for HOLD, not for the GUIDED of before
     assert d.mode == modes.HOLD and d.phase is Phase.READY
     assert d.odometry is Odometry.OK
+
+
+def test_arming_waits_for_the_autopilot_and_shows_neither_armed_nor_auto() -> None:
+    d = Driving()
+    d.handle(Event.NEW_MISSION)
+    d.handle(Event.SET_AUTO)  # AUTO selected while disarmed, as on ArduPilot
+    assert d.mode == modes.AUTO and not d.armed
+    assert d.handle(Event.ARM) == ["request_arm"]
+    assert (d.armed, d.driving, d.mode) == (False, False, modes.HOLD)
+    assert d.handle(Event.ARM) == []  # asked again while waiting: nothing new
+    assert d.handle(Event.FW_REFUSED) == ["arm_refused"]
+    assert d.engagement is Engagement.DISARMED and d.mode == modes.AUTO and not d.armed
+    d.handle(Event.ARM)
+    assert d.handle(Event.FW_ENGAGED) == ["engaged"]
+    assert d.armed and d.driving and d.mode == modes.AUTO
+
+
+def test_a_pilot_taking_the_autopilot_out_of_guided_stops_and_auto_resumes() -> None:
+    d = Driving(Engagement.ARMED)
+    d.handle(Event.NEW_MISSION)
+    d.handle(Event.SET_AUTO)
+    d.handle(Event.STEPPED)
+    assert d.handle(Event.FW_LEFT_GUIDED) == ["hold", "overridden"]
+    assert d.engagement is Engagement.OVERRIDDEN and d.phase is Phase.PAUSED
+    assert (d.armed, d.driving, d.mode) == (False, False, modes.HOLD)
+    assert d.handle(Event.SET_AUTO) == ["resume", "reengage"]
+    assert d.phase is Phase.AUTO_LIVE and d.mode == modes.HOLD and not d.driving
+    assert d.handle(Event.FW_ENGAGED) == ["engaged"]
+    assert d.driving and d.mode == modes.AUTO and d.stepped
+    # the pilot disarms it on the RC while it is out of GUIDED: nothing is commanded
+    d.handle(Event.FW_LEFT_GUIDED)
+    assert d.handle(Event.DROP_ARM) == [] and d.engagement is Engagement.DISARMED

@@ -135,14 +135,14 @@ def test_without_samples_renegotiation_backs_off():
 def test_rate_measured_and_the_operator_told_what_to_change():
     fw, ap, t = negotiate()
     fw.events.clear()
-    fw.statustexts.clear()
+    fw.stream_texts.clear()
     ap.samples(fw, t, 3.0, 40, 10)
     assert fw.rates is not None
     assert abs(fw.rates.boot_hz - 40) < 0.5 and abs(fw.rates.wall_hz - 400) < 5
     assert abs(fw.rates.speedup - 10) < 0.2
-    assert fw.statustexts == ["Pose 40 Hz via LPN+ATTITUDE (want 50)",
+    assert fw.stream_texts == ["Pose 40 Hz via LPN+ATTITUDE (want 50)",
                               "More: SCHED_LOOP_RATE>=63 (now 50), reboot"]
-    assert all(len("fw: " + s) <= 50 for s in fw.statustexts)
+    assert all(len("fw: " + s) <= 50 for s in fw.stream_texts)
     assert fw.events.count(EV_STREAMS) == 1
     assert abs(fw.min_odometry_timeout_s() - 3 / 400) < 1e-3
 
@@ -238,7 +238,7 @@ def test_samples_from_before_the_grant_do_not_count():
         t += 0.5
         ap.feed(fw.upkeep(t), t)
     assert fw.streams.settled
-    fw.statustexts.clear()
+    fw.stream_texts.clear()
     ap.samples(fw, t, 2.5, 40, 10)
     assert fw.rates is not None and abs(fw.rates.boot_hz - 40) < 0.5
-    assert fw.statustexts[0] == "Pose 40 Hz via LPN+ATTITUDE (want 50)"  # the first announced
+    assert fw.stream_texts[0] == "Pose 40 Hz via LPN+ATTITUDE (want 50)"  # the first announced

@@ -146,8 +146,20 @@ class Rig:
         assert len(acks) == 1, acks
         return acks[0]
 
-    def arm(self) -> int:
-        return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1).result
+    def arm(self, force: bool = False, max_ticks: int = 10) -> int:
+        """Arm as a station does: the first COMMAND_ACK is IN_PROGRESS (the firmware has not
+        answered yet) or final; after IN_PROGRESS exactly one final ACK follows."""
+        mark = len(self.got)
+        self.send(mav.MAVLink_command_long_message(
+            1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196 if force else 0, 0, 0, 0, 0, 0))
+        for _ in range(max_ticks):
+            self.tick()
+            acks = [m.result for m in self.msgs("COMMAND_ACK", mark)
+                    if m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM]
+            if acks and acks[-1] != mav.MAV_RESULT_IN_PROGRESS:
+                assert acks[:-1] in ([], [mav.MAV_RESULT_IN_PROGRESS]), acks
+                return acks[-1]
+        raise AssertionError(f"no final arm ACK in {max_ticks} ticks: {acks}")
 
     def disarm(self) -> int:
         return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0).result
@@ -228,7 +240,7 @@ def test_arm_needs_odometry_and_puts_the_firmware_in_guided_armed():
     assert ack.result == DEN and ack.target_system == 255 and ack.target_component == 190
     assert any("no odometry" in t for t in r.texts())
     # force-arm (param2 21196) skips the check
-    assert r.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196).result == ACC
+    assert r.arm(force=True) == ACC
     assert r.disarm() == ACC
     r.block_pose = False
     r.tick(3)
@@ -441,10 +453,37 @@ def test_firmware_refusing_to_arm_disarms_the_service(loaded: Rig):
         return None
 
     r.intercept = refuse
-    assert r.arm() == ACC
-    r.tick(3)
-    assert not r.svc.armed
-    assert any("refused" in t for t in r.texts())
+    mark = len(r.got)
+    assert r.arm() == mav.MAV_RESULT_FAILED  # the firmware's own answer, after IN_PROGRESS
+    assert [m.result for m in r.msgs("COMMAND_ACK", mark)] == [
+        mav.MAV_RESULT_IN_PROGRESS, mav.MAV_RESULT_FAILED]
+    assert not r.svc.armed and not heartbeat(r).base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert "Arm: autopilot refused (FAILED)" in r.texts()
+
+
+def test_firmware_not_confirming_arming_times_out(loaded: Rig):
+    r = loaded
+    r.intercept = lambda m: [] if m.get_type() == "COMMAND_LONG" else None  # no answer at all
+    assert r.set_mode(AUTO) == ACC
+    assert r.arm(max_ticks=400) == mav.MAV_RESULT_FAILED  # ENGAGE_TRIES at the upkeep rate
+    assert "Arm: autopilot did not confirm armed in GUIDED" in r.texts()
+    hb = heartbeat(r)
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and not r.setpoints()[-1].vx
+
+
+def test_arming_shows_neither_armed_nor_auto_until_the_firmware_confirms(loaded: Rig):
+    r = loaded
+    assert r.set_mode(AUTO) == ACC
+    r.send(mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                            1, 0, 0, 0, 0, 0, 0))
+    r.tick()  # the firmware has the commands, not yet answered
+    assert [m.result for m in r.msgs("COMMAND_ACK")][-1] == mav.MAV_RESULT_IN_PROGRESS
+    hb = heartbeat(r)
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == HOLD
+    r.tick(2)
+    assert r.msgs("COMMAND_ACK")[-1].result == ACC
+    hb = heartbeat(r)
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == AUTO
 
 
 def test_firmware_disarming_by_itself_disarms_the_service(loaded: Rig):
@@ -457,14 +496,17 @@ def test_firmware_disarming_by_itself_disarms_the_service(loaded: Rig):
 
 def test_firmware_leaving_guided_holds_and_auto_asks_again(loaded: Rig):
     r = driving(loaded)
+    seg = r.svc.ctl.status.segment
     r.sim.mode = 0  # the pilot switched the firmware to MANUAL
     r.tick(60)
-    assert r.svc.mode == HOLD and r.svc.armed
-    assert "HOLD: firmware left GUIDED" in r.texts()
+    hb = heartbeat(r)  # neither AUTO nor armed while the autopilot is out of GUIDED
+    assert hb.custom_mode == HOLD and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert "Autopilot in MANUAL: stopped, AUTO resumes" in r.texts()
     assert r.sim.mode == 0  # not fought over
     assert r.set_mode(AUTO) == ACC  # an explicit AUTO asks for GUIDED again
     r.tick(3)
-    assert r.sim.mode == GUIDED and r.svc.driving
+    assert r.sim.mode == GUIDED and r.svc.driving and heartbeat(r).custom_mode == AUTO
+    assert r.svc.ctl.status.segment == seg  # resumed where it was
 
 
 def test_firmware_reboot_disarms_and_a_new_start_carries_on(loaded: Rig):
@@ -679,3 +721,14 @@ def test_a_global_mission_restores_before_the_firmware_tells_its_origin(tmp_path
     clock_only = Service(ServiceConfig(state_dir=tmp_path), r.veh, [r.gcs])
     assert clock_only.ctl is not None and clock_only.route.n_waypoints == 2
     clock_only.close()
+
+
+def test_odometry_timeout_follows_the_received_rate_and_the_rate_is_the_services_word():
+    r = Rig(rate_hz=10.0)  # 10 Hz poses: 0.1 s between samples, VFO_ODOM_TMO is 0.1 s
+    r.tick(200)
+    assert r.svc._odom_tmo == pytest.approx(3.0 / r.svc.fw.rates.wall_hz)
+    assert r.svc._odom_tmo > float(r.svc.params.get("VFO_ODOM_TMO"))
+    assert "Pose 10 Hz via ODOMETRY (want 10)" in r.texts()  # not "fw: ..."
+    assert r.svc.counters.odom_timeouts == 0
+    r.set_param("VFO_ODOM_TMO", 0.05)  # below three periods: the floor stays
+    assert r.svc._odom_tmo == pytest.approx(3.0 / r.svc.fw.rates.wall_hz)

@@ -3,6 +3,10 @@
 `CommandServer.handle(msg, now_s)` decodes a command, asks the `VehicleControl` it was given
 to carry it out, and returns the COMMAND_ACK (plus any reply the command asks for). Anything
 not listed here is answered MAV_RESULT_UNSUPPORTED, as the command protocol requires.
+
+A command the control answers MAV_RESULT_IN_PROGRESS (arming: the autopilot has not answered
+yet) is remembered with the station that sent it; `finish()` gives that station the final
+COMMAND_ACK later, as the long-running-command protocol says.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ class CommandServer:
             c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated; MAVProxy still asks so
         }
         self.refused = 0
+        self.pending: dict[int, Peer] = {}  # command -> the station waiting for its final ACK
 
     def handle(self, msg: Any, now_s: float) -> list[Outgoing]:
         t = msg.get_type()
@@ -72,11 +77,25 @@ class CommandServer:
             except (ValueError, OverflowError):  # NaN/inf/out-of-range params
                 result, reason, extra = mav.MAV_RESULT_DENIED, f"{_name(cmd)}: bad parameter", []
         out = [Outgoing(command_ack(cmd, result, peer[0], peer[1]), peer)]
-        if result != mav.MAV_RESULT_ACCEPTED:
+        if result == mav.MAV_RESULT_IN_PROGRESS:
+            self.pending[cmd] = peer
+        elif result != mav.MAV_RESULT_ACCEPTED:
             self.refused += 1
             if reason:
                 out += statustext(mav.MAV_SEVERITY_WARNING, reason, peer)
         return out + extra
+
+    def finish(self, cmd: int, result: int, reason: str = "") -> list[Outgoing]:
+        """The final COMMAND_ACK of a command answered IN_PROGRESS (nothing if none waits)."""
+        peer = self.pending.pop(cmd, None)
+        if peer is None:
+            return []
+        out = [Outgoing(command_ack(cmd, result, peer[0], peer[1]), peer)]
+        if result != mav.MAV_RESULT_ACCEPTED:
+            self.refused += 1
+            if reason:
+                out += statustext(mav.MAV_SEVERITY_WARNING, reason, peer)
+        return out
 
     # ---- commands ----------------------------------------------------------------------
     def _arm(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:

@@ -2,7 +2,7 @@
 
 Streams are negotiated (vfo_rt/mavlink/streams.py): each request's COMMAND_ACK is read, a
 refused rate falls back to one the firmware grants, retries are bounded and backed off, and the
-sample rate actually received is measured (`rates`) and told to the operator (`statustexts`).
+sample rate actually received is measured (`rates`) and told to the operator (`stream_texts`).
 
 Reads ODOMETRY (local NED) or LOCAL_POSITION_NED + ATTITUDE, whichever the firmware sends;
 tracks the firmware's mode and armed state from its HEARTBEAT and COMMAND_ACKs; asks for the
@@ -35,7 +35,8 @@ ENGAGE_TRIES = 6  # arm/GUIDED attempts (3 s) before giving up; disarm/HOLD retr
 EV_RESTARTED = "restarted"  # the firmware's clock went backwards: it rebooted
 EV_DISARMED = "disarmed"  # it disarmed by itself after having armed for us
 EV_LEFT_GUIDED = "left_guided"  # it left GUIDED by itself while armed for us
-EV_ENGAGE_FAILED = "engage_failed"  # it refused, or never confirmed, arm/GUIDED
+EV_ENGAGE_FAILED = "engage_failed"  # it refused, or never confirmed, arm/GUIDED (engage_result)
+EV_ENGAGED = "engaged"  # it is armed and in GUIDED, as engage(True) asked
 EV_ORIGIN = "origin"  # its local origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) is new or changed
 EV_ODOMETRY = "odometry"  # first ODOMETRY after a stream request: LPN/ATTITUDE can slow down
 EV_STREAMS = "streams"  # streams settled and the received rate measured (FirmwareSide.rates)
@@ -81,7 +82,9 @@ class FirmwareSide:
         self.confirmed = True  # the firmware is in the wanted state (nothing to retry)
         self._tries = 0
         self._next_cmd_wall = 0.0
-        self.statustexts: list[str] = []  # firmware STATUSTEXTs to relay to ground stations
+        self.statustexts: list[tuple[int, str]] = []  # firmware (severity, text) to relay
+        self.stream_texts: list[str] = []  # the negotiation's report, the service's own words
+        self.engage_result: int | None = None  # MAV_RESULT of the refusal; None: no answer
         self.events: list[str] = []  # EV_* for the service; it clears the list
         self.autopilot: int | None = None  # MAV_AUTOPILOT_* from its heartbeat
         self.streams = StreamNegotiator(fw_sysid, fw_compid)
@@ -135,7 +138,7 @@ class FirmwareSide:
         elif t == "STATUSTEXT":
             self.streams.on_text(str(msg.text))
             if len(self.statustexts) < 16:
-                self.statustexts.append(str(msg.text))
+                self.statustexts.append((int(msg.severity), str(msg.text)))
         return False
 
     def _set_origin(self, lat: float, lon: float) -> None:
@@ -195,11 +198,11 @@ class FirmwareSide:
             elif self.want_mode is not None:
                 self.fw_mode = self.want_mode
             if not self.confirmed and self._satisfied():
-                self.confirmed = True
+                self._confirm()
         elif (msg.result in (mav.MAV_RESULT_DENIED, mav.MAV_RESULT_FAILED,
                              mav.MAV_RESULT_UNSUPPORTED)
               and self.want_armed and not self.confirmed):
-            self._give_up()
+            self._give_up(int(msg.result))
 
     # ---- wanted state ------------------------------------------------------------------
     def _satisfied(self) -> bool:
@@ -209,7 +212,7 @@ class FirmwareSide:
     def _check_drift(self) -> None:
         """After a heartbeat: confirm, or notice the firmware left the state it had reached."""
         if self._satisfied():
-            self.confirmed = True
+            self._confirm()
             return
         if not self.confirmed or not self.want_armed:
             return  # still being commanded (upkeep retries) / disarmed: nothing to fight for
@@ -221,9 +224,15 @@ class FirmwareSide:
             self.want_mode = None
             self.events.append(EV_LEFT_GUIDED)
 
-    def _give_up(self) -> None:
+    def _confirm(self) -> None:
+        if not self.confirmed and self.want_armed:
+            self.events.append(EV_ENGAGED)
+        self.confirmed = True
+
+    def _give_up(self, result: int | None = None) -> None:
         self.want_armed, self.want_mode = False, None
         self.confirmed = True
+        self.engage_result = result
         self.events.append(EV_ENGAGE_FAILED)
 
     def engage(self, armed: bool, wall_s: float) -> list[Any]:
@@ -249,7 +258,7 @@ class FirmwareSide:
         if self.confirmed or wall_s < self._next_cmd_wall:
             return []
         if self._satisfied() and self.fw_mode is not None:
-            self.confirmed = True
+            self._confirm()
             return []
         self._tries += 1
         if self.want_armed and self._tries >= ENGAGE_TRIES:
@@ -333,7 +342,7 @@ class FirmwareSide:
 
     def _relay_stream_texts(self) -> None:
         texts, self.streams.texts = self.streams.texts, []
-        self.statustexts += texts
+        self.stream_texts += texts
         self.events.append(EV_STREAMS)
 
     @property

@@ -11,18 +11,17 @@ region that has a row for it moves, and a region without a row ignores the event
   after HOLD resumes instead of starting over; the `*_STALE` phases are under way with a
   firmware that restarted since, whose time base the controller state no longer fits, so the
   next AUTO starts again at the current item.
-- `Engagement`: whether the operator armed the vehicle.
+- `Engagement`: whether the operator armed the vehicle and the autopilot did what that asks:
+  ARMING (asked, the autopilot has not confirmed armed + GUIDED yet), ARMED (it has),
+  OVERRIDDEN (armed, but a pilot or failsafe took the autopilot out of GUIDED).
 - `Odometry`: whether the firmware's samples stopped coming (the odometry failsafe).
 - `Stop`: which non-AUTO mode the operator chose (HOLD or GUIDED: both stand still).
 
 The mode reported to ground stations, `driving` and the rest are read from these states.
 
-Extending: engagement states for an autopilot that answers asynchronously are new members of
-`Engagement` and new rows, e.g. ARMING (an arm request pending: (DISARMED, ARM) -> ARMING
-"request_arm", (ARMING, FW_ARMED) -> WAIT_GUIDED, (ARMING, DROP_ARM) -> DISARMED),
-WAIT_GUIDED ((WAIT_GUIDED, FW_GUIDED) -> ARMED) and OVERRIDDEN (a pilot took the autopilot out
-of GUIDED: (ARMED, FW_LEFT_GUIDED) -> OVERRIDDEN, (OVERRIDDEN, FW_GUIDED) -> ARMED), with
-`driving` still "ARMED and an AUTO phase". Nothing else in this module changes.
+Only ARMED reports armed and drives; the mode reported is never AUTO while the engagement is
+ARMING or OVERRIDDEN (the autopilot is not armed in GUIDED then). Extending: new states are new
+enum members and new rows; nothing else in this module changes.
 """
 
 from __future__ import annotations
@@ -47,7 +46,9 @@ class Phase(Enum):
 
 class Engagement(Enum):
     DISARMED = "disarmed"
+    ARMING = "arming"  # asked the autopilot for armed + GUIDED; no answer yet
     ARMED = "armed"
+    OVERRIDDEN = "armed, autopilot out of GUIDED"
 
 
 class Odometry(Enum):
@@ -81,6 +82,9 @@ class Event(Enum):
     FW_RESTARTED = "firmware restarted"
     ODOM_LOST = "odometry lost"
     ODOM_BACK = "odometry back"
+    FW_ENGAGED = "autopilot armed in GUIDED"
+    FW_REFUSED = "autopilot refused arming/GUIDED"  # or never confirmed it
+    FW_LEFT_GUIDED = "autopilot left GUIDED"  # a pilot's switch or its own failsafe
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,7 +101,10 @@ class Step:
 #   for GUIDED again if it left GUIDED by itself)
 # hold: leave AUTO (said aloud for STOP); reset_to / jump_to: make an item current with the
 #   controller reset / keeping its time (under way); complete: mission-complete report
-# arm / disarm: engage / disengage the firmware; odom_lost / odom_back: the failsafe
+# request_arm: ask the autopilot for armed + GUIDED (the station's ACK waits: IN_PROGRESS);
+#   engaged / arm_refused: the final answer; reengage: GUIDED again after an override
+# overridden: say the autopilot left GUIDED; disarm: disengage the firmware
+# odom_lost / odom_back: the failsafe
 P, E, OD, S, V = Phase, Engagement, Odometry, Stop, Event
 _HOLD = Step(P.READY, "hold")
 TABLE: dict[tuple[State, Event], Step] = {
@@ -146,6 +153,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_READY, V.STOP): _HOLD,
     (P.AUTO_READY, V.DISARM): _HOLD,
     (P.AUTO_READY, V.DROP_ARM): _HOLD,
+    (P.AUTO_READY, V.FW_LEFT_GUIDED): _HOLD,
     (P.AUTO_READY, V.CLEAR): Step(P.NO_MISSION, "hold"),
     # ---- Phase: AUTO, under way
     (P.AUTO_LIVE, V.SET_AUTO): Step(),  # already in AUTO
@@ -158,6 +166,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_LIVE, V.STOP): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.DISARM): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.DROP_ARM): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.FW_LEFT_GUIDED): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.CLEAR): Step(P.NO_MISSION, "hold"),
     (P.AUTO_STALE, V.SET_AUTO): Step(),  # already in AUTO
     (P.AUTO_STALE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
@@ -168,15 +177,27 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_STALE, V.STOP): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.DISARM): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.DROP_ARM): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.FW_LEFT_GUIDED): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.CLEAR): Step(P.NO_MISSION, "hold"),
     # ---- Engagement
-    (E.DISARMED, V.ARM): Step(E.ARMED, "arm"),
+    (E.DISARMED, V.ARM): Step(E.ARMING, "request_arm"),
     (E.DISARMED, V.DISARM): Step(action="disarm"),  # a firmware a previous run left armed
     (E.DISARMED, V.MISSION_START): Step(refuse="Mission start: not armed"),
     (E.DISARMED, V.DROP_ARM): Step(refuse="not armed"),  # nothing to drop: no stop either
     (E.ARMED, V.ARM): Step(),  # already armed
     (E.ARMED, V.DISARM): Step(E.DISARMED, "disarm"),
     (E.ARMED, V.DROP_ARM): Step(E.DISARMED, "disarm"),
+    (E.ARMED, V.FW_LEFT_GUIDED): Step(E.OVERRIDDEN, "overridden"),
+    (E.ARMING, V.ARM): Step(),  # still waiting for the autopilot
+    (E.ARMING, V.FW_ENGAGED): Step(E.ARMED, "engaged"),
+    (E.ARMING, V.FW_REFUSED): Step(E.DISARMED, "arm_refused"),
+    (E.ARMING, V.DISARM): Step(E.DISARMED, "disarm"),
+    (E.ARMING, V.DROP_ARM): Step(E.DISARMED, "disarm"),
+    (E.OVERRIDDEN, V.ARM): Step(E.ARMING, "reengage"),
+    (E.OVERRIDDEN, V.SET_AUTO): Step(E.ARMING, "reengage"),
+    (E.OVERRIDDEN, V.MISSION_START): Step(E.ARMING, "reengage"),
+    (E.OVERRIDDEN, V.DISARM): Step(E.DISARMED, "disarm"),
+    (E.OVERRIDDEN, V.DROP_ARM): Step(E.DISARMED),  # the pilot disarmed it: command nothing
     # ---- Odometry
     (OD.OK, V.ODOM_LOST): Step(OD.LOST, "odom_lost"),
     (OD.LOST, V.ODOM_BACK): Step(OD.OK, "odom_back"),
@@ -259,7 +280,7 @@ class Driving:
 
     @property
     def mode(self) -> int:
-        if self.phase in AUTO_PHASES:
+        if self.phase in AUTO_PHASES and self.engagement in (Engagement.DISARMED, Engagement.ARMED):
             return modes.AUTO
         return modes.GUIDED if self.stop is Stop.GUIDED else modes.HOLD
 

@@ -2,8 +2,13 @@
 VehicleControl commands (arm, mode, mission start, current item) that move the driving
 state machine (`driving.Driving`). Its actions are carried out here, in `_act`.
 
-Arming puts the firmware in GUIDED and arms it; disarming (by the operator, or because the
-firmware disarmed, rebooted or dropped its link) puts it in HOLD and disarms it.
+Arming puts the firmware in GUIDED and arms it, and is answered with what the autopilot did:
+COMMAND_ACK IN_PROGRESS at once, then ACCEPTED when it reports armed + GUIDED, or its own
+refusal (FAILED, DENIED ...), or FAILED when it does not confirm within the engage retries
+(ENGAGE_TRIES x COMMAND_RETRY_S). An autopilot already armed in GUIDED is answered ACCEPTED
+at once. Disarming (by the operator, or because the firmware disarmed, rebooted or dropped its
+link) puts it in HOLD and disarms it. A pilot or failsafe taking it out of GUIDED stops the
+mission (OVERRIDDEN, HOLD shown); AUTO asks for GUIDED again and resumes.
 
 `Pilot` is the service's base class: it uses the parts `Service` wires (declared below).
 """
@@ -20,19 +25,21 @@ from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
 from vfo_rt.io.clock import Clock
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
-from vfo_rt.mavlink.commands import Result
+from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.service.driving import Driving, Event, Refused
+from vfo_rt.service.driving import Driving, Engagement, Event, Refused
 from vfo_rt.service.streams import Streams
 
 log = logging.getLogger("vfo_rt.service.pilot")
 
 ACCEPTED, DENIED = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
+IN_PROGRESS, FAILED = mav.MAV_RESULT_IN_PROGRESS, mav.MAV_RESULT_FAILED
+ARM_CMD = mav.MAV_CMD_COMPONENT_ARM_DISARM
 SEV_INFO, SEV_WARN, SEV_CRIT = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING, mav.MAV_SEVERITY_CRITICAL
 _MODE_EVENTS = {modes.HOLD: Event.SET_HOLD, modes.GUIDED: Event.SET_GUIDED}
 _LOUD = frozenset({Event.STOP, Event.CLEAR})  # "HOLD: why" told to the operator
@@ -45,6 +52,7 @@ class Pilot:
     wall: Clock
     params: ParamStore
     missions: MissionServer
+    commands: CommandServer
     streams: Streams
     counters: Any
     odom_age: Any  # deque[float]
@@ -125,10 +133,29 @@ class Pilot:
             tn = st.passed[-1][2] if st.passed else float("nan")
             self._outbox += statustext(SEV_INFO, f"Mission complete: tau_N {tn:.2f} s")
             self._outbox.append(Outgoing(self.streams.mission_current(), None))
-        elif action == "arm":
+        elif action in ("request_arm", "reengage"):
             self._send_vehicle(self.fw.engage(True, self.wall.now()))
+            if action == "reengage":
+                self._outbox += statustext(SEV_INFO, "Asking the autopilot for GUIDED again")
+        elif action == "engaged":
+            self._outbox += self.commands.finish(ARM_CMD, ACCEPTED)
             self._outbox += statustext(SEV_INFO, "Armed")
+        elif action == "arm_refused":
+            r = self.fw.engage_result
+            why = ("Arm: autopilot did not confirm armed in GUIDED" if r is None
+                   else f"Arm: autopilot refused ({_result_name(r)})")
+            self._outbox += self.commands.finish(ARM_CMD, FAILED if r is None else r, why)
+            self._outbox += statustext(SEV_WARN, why)
+        elif action == "overridden":
+            mode = self.fw.fw_mode
+            name = modes.name(mode) if mode is not None else "another mode"
+            text = f"Autopilot in {name}: stopped" if ev is Event.FW_LEFT_GUIDED else why
+            self._outbox += statustext(SEV_WARN, f"{text}, AUTO resumes")
         elif action == "disarm":
+            if ev is Event.DISARM:  # the disarm's own ACK answers the station
+                self.commands.pending.pop(ARM_CMD, None)
+            else:
+                self._outbox += self.commands.finish(ARM_CMD, FAILED, f"Arm: {why}")
             # Also when disarmed already: an explicit disarm must reach a firmware a previous
             # run left armed.
             odom = self.fw.odom
@@ -190,8 +217,11 @@ class Pilot:
                 return DENIED, "Arm: no odometry from the firmware"
             if not self.vehicle.connected:
                 return DENIED, "Arm: firmware link down"
+        ready = self.fw.ready  # the autopilot is armed in GUIDED already (e.g. vfo-sim's)
         self._event(Event.ARM)
-        return ACCEPTED, ""
+        if self.drive.engagement is Engagement.ARMING and ready:
+            self._event(Event.FW_ENGAGED)
+        return (ACCEPTED if self.drive.armed else IN_PROGRESS), ""
 
     def disarm(self, force: bool) -> Result:
         was = self.drive.armed
@@ -206,10 +236,7 @@ class Pilot:
                 self._event(Event.SET_AUTO)
             except Refused as exc:
                 return DENIED, str(exc)
-            if self.drive.armed and self.fw.want_mode is None:
-                # The firmware left GUIDED by itself earlier; an explicit AUTO asks for it again.
-                self._send_vehicle(self.fw.engage(True, self.wall.now()))
-            return ACCEPTED, ""
+            return ACCEPTED, ""  # after an override, OVERRIDDEN -> ARMING asked for GUIDED
         ev = _MODE_EVENTS.get(custom_mode)
         if ev is None:
             return DENIED, (f"Mode {custom_mode} not supported (HOLD {modes.HOLD}, "
@@ -275,7 +302,7 @@ class Pilot:
         else:
             u1 = u2 = 0.0
             self.last_u = (0.0, 0.0)
-        if d.armed or self._answer_always:
+        if d.armed or d.engagement is Engagement.ARMING or self._answer_always:
             self.vehicle.send(self.fw.setpoint(u1, u2, odom.time_boot_ms))
             self.counters.setpoints += 1
         self.odom_age.append(age)
@@ -399,3 +426,8 @@ class Pilot:
     def _send_vehicle(self, msgs: list[Any]) -> None:
         for m in msgs:
             self.vehicle.send(m)
+
+
+def _result_name(result: int) -> str:
+    entry = mav.enums["MAV_RESULT"].get(result)
+    return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"result {result}"

@@ -179,7 +179,7 @@ class Service(Pilot):
         self._veh_connected = connected
         if connected and (self.fw.odom is None or self.drive.odom_lost):
             # No odometry: (re)ask for the streams, e.g. after the firmware restarted.
-            self._send_vehicle(self.fw.stream_requests(self.rate_hz))
+            self._send_vehicle(self.fw.stream_requests(self.rate_hz, wall_s))
 
     def job_loop_report(self, loop_s: float, wall_s: float) -> None:
         t, c = time.monotonic(), time.process_time()
@@ -195,7 +195,7 @@ class Service(Pilot):
         self.persist.save_params(self.params)
         try:
             if name == "VFO_ODOM_TMO":
-                self._odom_tmo = float(value)
+                self._odom_tmo = max(float(value), self.fw.min_odometry_timeout_s() or 0.0)
             elif name in ROUTE_PARAMS:
                 self._replan(f"{name} change")
             elif name in CONTROLLER_PARAMS and self.ctl is not None:
@@ -214,7 +214,19 @@ class Service(Pilot):
             self._outbox += statustext(SEV_INFO, "Firmware link back")
         self._veh_ever_connected = self._veh_connected = True
         log.info("firmware link up: requesting streams at %g Hz", self.rate_hz)
-        self._send_vehicle(self.fw.stream_requests(self.rate_hz))
+        self._send_vehicle(self.fw.stream_requests(self.rate_hz, self.wall.now()))
+
+    def _streams_settled(self) -> None:
+        """The received pose rate is known: the odometry timeout covers three sample periods
+        (VFO_ODOM_TMO is a floor), and the operator reads the rate from the service itself."""
+        texts, self.fw.stream_texts = self.fw.stream_texts, []
+        for text in texts:
+            self._outbox += statustext(SEV_INFO, text)
+        floor = self.fw.min_odometry_timeout_s()
+        tmo = max(float(self.params.get("VFO_ODOM_TMO")), floor or 0.0)
+        if tmo != self._odom_tmo:
+            self._odom_tmo = tmo
+            log.info("odometry timeout %.3f s (pose rate %s)", tmo, self.fw.rates)
 
     def _on_fw_events(self) -> None:
         events, self.fw.events = self.fw.events, []
@@ -224,14 +236,18 @@ class Service(Pilot):
                 self._firmware_gone("firmware restarted")
             elif ev == fwe.EV_DISARMED:
                 self._drop_arm("firmware disarmed")
+            elif ev == fwe.EV_ENGAGED:
+                self._event(Event.FW_ENGAGED)
             elif ev == fwe.EV_ENGAGE_FAILED:
-                self._drop_arm("firmware refused GUIDED/arming")
+                self._stop(Event.FW_REFUSED, "autopilot refused GUIDED/arming")
             elif ev == fwe.EV_LEFT_GUIDED:
-                self._stop(Event.STOP, "firmware left GUIDED")
+                self._stop(Event.FW_LEFT_GUIDED, "autopilot left GUIDED")
             elif ev == fwe.EV_ORIGIN:
                 self._origin_changed()
             elif ev == fwe.EV_ODOMETRY:
                 self._send_vehicle(self.fw.slow_pose_streams())
+            elif ev == fwe.EV_STREAMS:
+                self._streams_settled()
 
     def flush(self) -> None:
         if not self._outbox:
@@ -250,9 +266,9 @@ class Service(Pilot):
                 new_odom = True
         if fw.events:
             self._on_fw_events()
-        if fw.statustexts:
-            for text in fw.statustexts:
-                self._outbox += statustext(SEV_INFO, f"fw: {text}"[:50])
+        if fw.statustexts:  # the autopilot's words at its severity ("Arm: ..." is CRITICAL)
+            for sev, text in fw.statustexts:
+                self._outbox += statustext(sev, f"fw: {text}"[:50])
             fw.statustexts.clear()
         for link in self.gcs:
             for m in link.poll(wall_s):

@@ -24,6 +24,8 @@ SERVICE = (1, 1)  # the service's system / component id toward ground stations
 Cond = Callable[[Any], bool]
 
 
+IN_PROGRESS_WAIT_S = 10.0  # the final ACK of a command answered IN_PROGRESS
+
 class GcsError(TimeoutError):
     """A bounded wait ended without the answer; the message says which."""
 
@@ -63,6 +65,8 @@ class GroundStation:
         self.command_timeout_s, self.command_tries = command_timeout_s, command_tries
         self.param_timeout_s, self.param_tries = param_timeout_s, param_tries
         self.texts: list[tuple[float, str]] = []  # (arrival, STATUSTEXT)
+        self.severities: list[tuple[int, str]] = []  # (severity, STATUSTEXT)
+        self.in_progress = 0  # COMMAND_ACK IN_PROGRESS answers seen by command()
         self.reached: list[int] = []  # MISSION_ITEM_REACHED seqs
         self.modes: list[tuple[float, int, bool]] = []  # service heartbeats: t, mode, armed
         self.on_message: Callable[[Any], None] | None = None
@@ -90,6 +94,7 @@ class GroundStation:
         t, now = m.get_type(), time.monotonic()
         if t == "STATUSTEXT":
             text = str(m.text).split("\x00", 1)[0]
+            self.severities.append((int(m.severity), text))
             cid = int(getattr(m, "id", 0) or 0)
             if cid:  # a chunk of a long text: join until the short (last) chunk
                 parts = self._chunks.setdefault(cid, [])
@@ -149,12 +154,19 @@ class GroundStation:
     # --- commands ----------------------------------------------------------------------------
     def command(self, cmd: int, *params: float, timeout: float | None = None,
                 tries: int | None = None) -> Any | None:
-        """COMMAND_LONG, resent up to `tries` times; its COMMAND_ACK or None."""
+        """COMMAND_LONG, resent up to `tries` times; its final COMMAND_ACK or None. After an
+        IN_PROGRESS (arming waits for the autopilot) it is not resent: the final ACK is awaited
+        for up to IN_PROGRESS_WAIT_S, as MAVSDK and QGroundControl do."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         for _ in range(tries or self.command_tries):
             self.conn.mav.command_long_send(*SERVICE, cmd, 0, *p)
             ack = self.recv(["COMMAND_ACK"], timeout or self.command_timeout_s,
                             lambda m: m.command == cmd)
+            if ack is not None and ack.result == mav.MAV_RESULT_IN_PROGRESS:
+                self.in_progress += 1
+                ack = self.recv(["COMMAND_ACK"], IN_PROGRESS_WAIT_S,
+                                lambda m: m.command == cmd
+                                and m.result != mav.MAV_RESULT_IN_PROGRESS)
             if ack is not None:
                 return ack
         return None
