@@ -144,8 +144,8 @@ class Pilot:
             r = self.fw.engage_result
             why = ("Arm: autopilot did not confirm armed in GUIDED" if r is None
                    else f"Arm: autopilot refused ({_result_name(r)})")
-            self._outbox += self.commands.finish(ARM_CMD, FAILED if r is None else r, why)
-            self._outbox += statustext(SEV_WARN, why)
+            out = self.commands.finish(ARM_CMD, FAILED if r is None else r, why)
+            self._outbox += out or statustext(SEV_WARN, why)  # finish() tells the asker
         elif action == "overridden":
             mode = self.fw.fw_mode
             name = modes.name(mode) if mode is not None else "another mode"
