@@ -188,6 +188,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (E.ARMED, V.DISARM): Step(E.DISARMED, "disarm"),
     (E.ARMED, V.DROP_ARM): Step(E.DISARMED, "disarm"),
     (E.ARMED, V.FW_LEFT_GUIDED): Step(E.OVERRIDDEN, "overridden"),
+    (E.ARMED, V.FW_REFUSED): Step(E.DISARMED, "disarm"),  # armed on a belief it then broke
     (E.ARMING, V.ARM): Step(),  # still waiting for the autopilot
     (E.ARMING, V.FW_ENGAGED): Step(E.ARMED, "engaged"),
     (E.ARMING, V.FW_REFUSED): Step(E.DISARMED, "arm_refused"),
