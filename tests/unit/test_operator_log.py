@@ -50,7 +50,8 @@ def test_the_story_of_a_mission_and_silence_while_it_drives(caplog):
     assert said == told  # every STATUSTEXT, once, in order
     assert [t for t in messages(caplog, "vfo_rt.state") if not t.startswith("firmware:")] == [
         "mission: no mission -> ready (new mission)",
-        "arming: disarmed -> armed (arm)",
+        "arming: disarmed -> arming (arm)",
+        "arming: arming -> armed (autopilot armed in GUIDED)",
         "mission: ready -> AUTO, not started (set AUTO)",
         "mission: AUTO, not started -> AUTO, under way (controller stepped)",
     ]
