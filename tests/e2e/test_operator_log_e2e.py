@@ -69,7 +69,8 @@ def test_a_whole_session_tells_its_story():
     k = first(r"INFO +vfo_rt\.status: Mission: 5 WP, predicted [\d.]+ s$", k)
     k = first(r"ERROR +vfo_rt\.status: Mission rejected: item 2: way-point 10\.0 km from home, "
               r"over the 5\.0 km limit \(VFO_MAX_DIST\)$", k)
-    k = first(r"vfo_rt\.state: arming: disarmed -> armed \(arm\)$", k)
+    k = first(r"vfo_rt\.state: arming: disarmed -> arming \(arm\)$", k)
+    k = first(r"vfo_rt\.state: arming: arming -> armed \(autopilot armed in GUIDED\)$", k)
     k = first(r"vfo_rt\.state: mission: ready -> AUTO, not started \(set AUTO\)$", k)
     k = first(r"vfo_rt\.state: firmware: armed, GUIDED$", k)
     k = first(r"WARNING +vfo_rt\.io\.links: link tcp:\S+: lost \(peer closed the connection\); "
@@ -77,7 +78,8 @@ def test_a_whole_session_tells_its_story():
     k = first(r"WARNING +vfo_rt\.status: Firmware link lost: waiting for it$", k)
     k = first(r"INFO +vfo_rt\.io\.links: link tcp:\S+: back after [\d.]+ s$", k)
     k = first(r"WARNING +vfo_rt\.status: Disarmed: firmware restarted$", k)
-    k = first(r"vfo_rt\.state: arming: disarmed -> armed \(arm\)$", k)
+    k = first(r"vfo_rt\.state: arming: disarmed -> arming \(arm\)$", k)
+    k = first(r"vfo_rt\.state: arming: arming -> armed \(autopilot armed in GUIDED\)$", k)
     k = first(r"INFO +vfo_rt\.status: Mission complete: tau_N [\d.]+ s$", k)
     first(r"vfo_rt\.run: stopped after \d+ ticks$", k)
     # once per change, never once per retry, and no empty statistics line
