@@ -77,7 +77,8 @@ def test_station_messages():
 def test_table_rows_document_every_rule():
     rows = rt.table()
     n = (len(rt.FIRMWARE_RULES) + len(rt.STATION_RULES) + len(rt.COMMAND_RULES)
-         + len(rt.FIRMWARE_OWNED_PREFIXES) + len(rt.STATION_OWNED_PREFIXES))
+         + len(rt.FIRMWARE_OWNED_PREFIXES) + len(rt.STATION_OWNED_PREFIXES)
+         + len(rt.COMMAND_OWNED_PREFIXES) + 4)  # + the defaults, one row each
     assert len(rows) == n
     assert all(a in (rt.FORWARD, rt.FORWARD_IDLE, rt.OWNED, rt.PARAMS, rt.MERGED, rt.TEXT, rt.DROP)
                and why for _, _, a, why in rows)

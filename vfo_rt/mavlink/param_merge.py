@@ -173,7 +173,9 @@ class ParamMerge:
             if not is_for_us(msg, sysid, compid, allow_broadcast=False):
                 return out
             set_name = field_str(msg.param_id)
-            if self.is_vfo(set_name) or (self.state == READY and set_name not in self.fw):
+            # unknown: not in a fetched list, or no firmware parameter heard of at all yet
+            unknown = set_name not in self.fw and (self.state == READY or self.fw_count is None)
+            if self.is_vfo(set_name) or unknown:
                 out.to_stations += self._recount(vfo.handle(msg, now_s))  # ours, or unknown
             else:
                 out.to_firmware.append(mav.MAVLink_param_set_message(

@@ -82,6 +82,8 @@ FIRMWARE_RULES: dict[str, tuple[str, str]] = {
     "MEMINFO": (FORWARD, "autopilot health"),
     "SYSTEM_TIME": (FORWARD, "GPS time"),
     "VIBRATION": (FORWARD, "autopilot health"),
+    "AHRS2": (DROP, "a second attitude and position estimate would contradict the VFO's"),
+    "AHRS3": (DROP, "as AHRS2"),
     "TIMESYNC": (DROP, "answered per link; a forwarded one would measure the wrong path"),
 }
 FIRMWARE_OWNED_PREFIXES: tuple[str, ...] = ("MISSION_",)  # its mission protocol: never shown
@@ -130,6 +132,11 @@ COMMAND_RULES: dict[int, tuple[str, str]] = {
     mav.MAV_CMD_DO_SET_SERVO: (FORWARD_IDLE, "may move the wheels"),
     mav.MAV_CMD_DO_FLIGHTTERMINATION: (FORWARD, "an emergency stop is always the pilot's"),
 }
+# Families by name: navigation and user way-point commands are mission items (driving is the
+# VFO's); an id this dialect (ArduPilot's own) does not name is unknown to both sides.
+COMMAND_OWNED_PREFIXES: tuple[str, ...] = ("MAV_CMD_NAV_", "MAV_CMD_WAYPOINT_USER_",
+                                           "MAV_CMD_SPATIAL_USER_")
+_COMMAND_NAMES: dict[int, str] = {k: e.name for k, e in mav.enums["MAV_CMD"].items()}
 # SET_MESSAGE_INTERVAL / REQUEST_MESSAGE name a message in param1: those the service emits
 # itself it answers; the others are the autopilot's and forwarded.
 _STREAM_COMMANDS = (mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAV_CMD_REQUEST_MESSAGE)
@@ -166,8 +173,15 @@ def classify(msg: Any, source: str) -> str:
     if name in ("COMMAND_LONG", "COMMAND_INT"):
         cmd = int(msg.command)
         if cmd in _STREAM_COMMANDS:
-            return message_owner(int(msg.param1))
-        return COMMAND_RULES.get(cmd, (FORWARD, ""))[0]
+            p1 = float(msg.param1)
+            # a message id that is no integer: the service's own refusal answers it
+            return message_owner(int(p1)) if p1.is_integer() else OWNED
+        if cmd in COMMAND_RULES:
+            return COMMAND_RULES[cmd][0]
+        cname = _COMMAND_NAMES.get(cmd)
+        if cname is None or cname.startswith(COMMAND_OWNED_PREFIXES):
+            return OWNED  # answered by the service (UNSUPPORTED)
+        return FORWARD
     if name.startswith(STATION_OWNED_PREFIXES):
         return OWNED
     return STATION_RULES.get(name, (FORWARD, ""))[0]
@@ -183,4 +197,11 @@ def table() -> list[tuple[str, str, str, str]]:
     for cmd, (a, w) in COMMAND_RULES.items():
         entry = mav.enums["MAV_CMD"].get(cmd)
         rows.append((FROM_STATION, entry.name if entry else str(cmd), a, w))
+    rows += [(FROM_STATION, p + "*", OWNED, "mission items: driving is the VFO's")
+             for p in COMMAND_OWNED_PREFIXES]
+    rows.append((FROM_STATION, "(a command id the dialect does not name)", OWNED,
+                 "unknown to both: the service answers UNSUPPORTED"))
+    rows.append((FROM_STATION, "(any other command)", FORWARD, "the autopilot's"))
+    rows.append((FROM_STATION, "(any other message)", FORWARD, "the autopilot's"))
+    rows.append((FROM_FIRMWARE, "(any other message)", FORWARD, "its telemetry"))
     return rows

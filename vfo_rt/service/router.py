@@ -1,10 +1,19 @@
 """Where each ground-station message goes, and who may send it.
 
-`RULES` is the one table: a message type (or a `PREFIX_*` family) -> the destination that
-handles it and whether it writes (changes mission, parameters, mode or arming: refused from
-systems outside the allow-list). The first matching rule wins; types without a rule are
-counted and dropped. Rules toward the firmware ("forward to the firmware", "forwarded from
-the firmware") would be more destinations in the same table.
+What is forwarded and what the service owns is decided once, by `vfo_rt.mavlink.routing`
+(`classify()`, both directions). For what the service owns, `RULES` says which handler takes
+it: a message type (or a `PREFIX_*` family) -> the destination and whether it writes (changes
+mission, parameters, mode or arming: refused from systems outside the allow-list). The first
+matching rule wins; owned types without a rule are dropped.
+
+Forwarding (`Forwarder`): a station's message for the autopilot is re-sent on the firmware
+link with the station's own source ids, so the autopilot answers the station (its
+COMMAND_ACK's target is the station's sysid/compid) and takes MANUAL_CONTROL from its
+SYSID_MYGCS; a forwarded message always counts as a write (allow-list), and the link's
+signing check has dropped unsigned frames before the router sees them. The autopilot's
+telemetry is re-sent to every station (re-packed per link: signed there, sys/comp of the
+service). Both directions are queued while the links are read and sent by `flush()` after the
+control job, so forwarding never delays a setpoint; the queues are bounded.
 
 The router also drops our own messages echoed back, tracks the ground station's heartbeat
 (for the FS_GCS failsafe), remembers which link each peer spoke on, and sends answers back
@@ -14,13 +23,15 @@ over that link.
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.io.links import Link
+from vfo_rt.mavlink import routing
 from vfo_rt.mavlink.types import Outgoing, Peer, statustext
 
 log = logging.getLogger("vfo_rt.service.router")
@@ -75,9 +86,10 @@ class _Counters(Protocol):
 
 class Router:
     def __init__(self, sysid: int, compid: int, gcs: list[Link], allow: frozenset[int] | None,
-                 handlers: dict[str, Handler], counters: _Counters, outbox: list[Outgoing]
-                 ) -> None:
+                 handlers: dict[str, Handler], counters: _Counters, outbox: list[Outgoing],
+                 forwarder: Forwarder | None = None) -> None:
         self.sysid, self.compid = sysid, compid
+        self.fwd = forwarder  # None: nothing is forwarded (no firmware link)
         self.gcs = gcs
         self.allow = allow  # None: everyone may write
         self.handlers = handlers
@@ -98,6 +110,16 @@ class Router:
             return  # our own messages echoed back
         self.counters.gcs_msgs += 1
         self.peer_link[src] = link
+        if self.fwd is not None:
+            action = self.fwd.station_action(m)
+            if action in (routing.FORWARD, routing.FORWARD_IDLE):
+                if self.allow is not None and src[0] not in self.allow:
+                    self.counters.gcs_refused += 1
+                else:
+                    self.outbox += self.fwd.from_station(m, action, src)
+                return
+            if action == routing.DROP:
+                return
         if t in self._rules:
             rule = self._rules[t]
         else:
@@ -140,3 +162,128 @@ class Router:
         else:
             for link in self.gcs:
                 link.send(o.msg)
+
+
+# ---- forwarding between the autopilot and the stations ------------------------------------
+QUEUE_LEN = 512  # per direction; more than this between two flushes is dropped and counted
+_COMMANDS = ("COMMAND_LONG", "COMMAND_INT")
+
+
+@dataclass
+class ForwardStats:
+    to_firmware: int = 0  # station messages sent on to the autopilot
+    to_stations: int = 0  # autopilot messages sent on to the stations (once per message)
+    answers: int = 0  # autopilot answers (COMMAND_ACK ...) routed back to the asking station
+    refused_driving: int = 0  # FORWARD_IDLE messages refused while the service drives
+    dropped: int = 0  # queue full, or the message would not pack
+
+
+@dataclass
+class Forwarder:
+    """The forwarding half of the router; what to forward is `routing.classify()`'s answer.
+
+    `driving()` says whether the service drives (FORWARD_IDLE refused); `fw_params` takes the
+    autopilot's PARAM_VALUEs (the parameter merge) and returns what goes to the stations."""
+
+    sysid: int
+    compid: int
+    vehicle: Link
+    fw_sysid: int
+    fw_compid: int
+    driving: Callable[[], bool]
+    fw_params: Handler | None = None
+    stats: ForwardStats = field(default_factory=ForwardStats)
+    # the autopilot's SYS_STATUS battery fields (voltage mV, current cA, remaining %), merged
+    # into the service's SYS_STATUS; None until it sent one
+    battery: tuple[int, int, int] | None = None
+    _to_fw: deque[tuple[Any, Peer]] = field(default_factory=deque)
+    _to_gcs: deque[Outgoing] = field(default_factory=deque)
+    _fw_action: dict[str, str] = field(default_factory=dict)  # classify() per type seen
+    _st_action: dict[str, str] = field(default_factory=dict)
+
+    # ---- from a station (the router has checked echo and trust is the router's) --------
+    def station_action(self, m: Any) -> str:
+        t = m.get_type()
+        if t in _COMMANDS:  # by command id (and message id for the stream commands)
+            return routing.classify(m, routing.FROM_STATION)
+        a = self._st_action.get(t)
+        if a is None:
+            a = self._st_action[t] = routing.classify(m, routing.FROM_STATION)
+        return a
+
+    def from_station(self, m: Any, action: str, src: Peer) -> list[Outgoing]:
+        """Queue `m` for the autopilot; a FORWARD_IDLE one is refused while driving."""
+        t = m.get_type()
+        if action == routing.FORWARD_IDLE and self.driving():
+            self.stats.refused_driving += 1
+            out = statustext(mav.MAV_SEVERITY_WARNING, f"{t} refused while driving", src)
+            if t in _COMMANDS:
+                ack = mav.MAVLink_command_ack_message(int(m.command), mav.MAV_RESULT_DENIED,
+                                                      0, 0, src[0], src[1])
+                out.insert(0, Outgoing(ack, src))
+            return out
+        if (self.fw_sysid, self.fw_compid) != (self.sysid, self.compid) and getattr(
+                m, "target_system", None) == self.sysid:
+            m.target_system = self.fw_sysid  # addressed to "the rover": that is the autopilot
+            if getattr(m, "target_component", None) == self.compid:
+                m.target_component = self.fw_compid
+        self._queue(self._to_fw, (m, src))
+        return []
+
+    # ---- from the autopilot (in the link reading path: a dict lookup, an append) -------
+    def from_firmware(self, m: Any, wall_s: float) -> None:
+        t = m.get_type()
+        a = self._fw_action.get(t)
+        if a is None:
+            a = self._fw_action[t] = routing.classify(m, routing.FROM_FIRMWARE)
+        if a == routing.FORWARD:
+            dest = self._addressee(m)
+            if dest != (self.sysid, COMPANION_COMPID):
+                self._queue(self._to_gcs, Outgoing(m, dest))
+        elif t == "COMMAND_ACK":
+            dest = self._addressee(m)
+            if dest is not None and dest[1] != COMPANION_COMPID and dest[1] != self.compid:
+                self.stats.answers += 1  # the answer to a command forwarded for a station
+                self._queue(self._to_gcs, Outgoing(m, dest))
+        elif a == routing.MERGED:
+            if m.get_srcSystem() == self.fw_sysid and m.get_srcComponent() == self.fw_compid:
+                self.battery = (int(m.voltage_battery), int(m.current_battery),
+                                int(m.battery_remaining))
+        elif a == routing.PARAMS and self.fw_params is not None:
+            for o in self.fw_params(m, wall_s):
+                self._queue(self._to_gcs, o)
+
+    @staticmethod
+    def _addressee(m: Any) -> Peer | None:
+        ts = getattr(m, "target_system", 0)
+        return (int(ts), int(getattr(m, "target_component", 0))) if ts else None
+
+    # ---- out, after the control job ---------------------------------------------------
+    def _queue(self, q: deque[Any], item: Any) -> None:
+        if len(q) >= QUEUE_LEN:
+            self.stats.dropped += 1
+        else:
+            q.append(item)
+
+    def flush(self, router: Router) -> None:
+        """Send what was queued: to the autopilot with the station's source ids (its answers
+        then name the station), to the stations through the router."""
+        mav_ = self.vehicle.mav
+        while self._to_fw:
+            m, src = self._to_fw.popleft()
+            keep = mav_.srcSystem, mav_.srcComponent
+            mav_.srcSystem, mav_.srcComponent = src
+            try:
+                self.vehicle.send(m)
+                self.stats.to_firmware += 1
+            except Exception:  # a field that will not pack: that message only
+                self.stats.dropped += 1
+            finally:
+                mav_.srcSystem, mav_.srcComponent = keep
+        while self._to_gcs:
+            o = self._to_gcs.popleft()
+            try:
+                router.send(o)
+                self.stats.to_stations += 1
+            except Exception:
+                self.stats.dropped += 1

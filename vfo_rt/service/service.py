@@ -26,6 +26,7 @@ from vfo_rt.mavlink import firmware_side as fwe
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionServer
+from vfo_rt.mavlink.param_merge import ParamMerge
 from vfo_rt.mavlink.param_server import ParamServer
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, Peer, statustext
@@ -33,7 +34,7 @@ from vfo_rt.service.driving import Event
 from vfo_rt.service.loop import Loop
 from vfo_rt.service.persistence import Persistence
 from vfo_rt.service.pilot import Pilot
-from vfo_rt.service.router import COMMANDS, COMPANION_COMPID, MISSIONS, PARAMS, Router
+from vfo_rt.service.router import COMMANDS, COMPANION_COMPID, MISSIONS, PARAMS, Forwarder, Router
 from vfo_rt.service.scheduler import Scheduler, schedule
 from vfo_rt.service.streams import Streams
 
@@ -98,11 +99,17 @@ class Service(Pilot):
             self.sysid, config.compid, self._validate_mission, self._replace_mission,
             on_clear=self._clear_mission, on_set_current=self._on_set_current_msg)
         self.param_server = ParamServer(self.params, self.sysid, config.compid)
+        self.param_merge = ParamMerge(self.param_server, config.fw_sysid, config.fw_compid)
+        self.param_merge.start(self.wall.now())  # no firmware ever: the VFO list alone
         self.commands = CommandServer(self.sysid, config.compid, self)
         self._outbox: list[Outgoing] = []  # to ground stations, sent by flush()
+        self.forwarder = Forwarder(self.sysid, config.compid, vehicle, config.fw_sysid,
+                                   config.fw_compid, lambda: self.drive.driving,
+                                   self.param_merge.handle_firmware)
         self.router = Router(self.sysid, config.compid, self.gcs, config.gcs_allow,
-                             {MISSIONS: self._handle_mission, PARAMS: self.param_server.handle,
-                              COMMANDS: self.commands.handle}, self.counters, self._outbox)
+                             {MISSIONS: self._handle_mission, PARAMS: self._handle_params,
+                              COMMANDS: self.commands.handle}, self.counters, self._outbox,
+                             self.forwarder)
         Pilot.__init__(self, answer_always=config.clock == "vehicle")  # lockstep: every answer
         self._veh_connected = False
         self._veh_ever_connected = False
@@ -144,6 +151,11 @@ class Service(Pilot):
             out.append(Outgoing(self.streams.mission_current(), None))
         return out
 
+    def _handle_params(self, m: Any, wall_s: float) -> list[Outgoing]:
+        routed = self.param_merge.handle_station(m, wall_s)
+        self._send_vehicle(routed.to_firmware)
+        return routed.to_stations
+
     # ---- VehicleControl: the streams' part ----------------------------------------------
     def request_message(self, msg_id: int, dest: Peer) -> tuple[int, list[Outgoing]]:
         return self.streams.request_message(msg_id, dest)
@@ -158,6 +170,9 @@ class Service(Pilot):
     def job_protocols(self, loop_s: float, wall_s: float) -> None:
         self._outbox += self.missions.poll(wall_s)
         self._outbox += self.param_server.poll(wall_s)
+        routed = self.param_merge.poll(wall_s)
+        self._outbox += routed.to_stations
+        self._send_vehicle(routed.to_firmware)
 
     def job_failsafes(self, loop_s: float, wall_s: float) -> None:
         self._odometry_failsafe(wall_s)
@@ -215,6 +230,7 @@ class Service(Pilot):
         self._veh_ever_connected = self._veh_connected = True
         log.info("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz))
+        self._send_vehicle(self.param_merge.start(self.wall.now()))
 
     def _on_fw_events(self) -> None:
         events, self.fw.events = self.fw.events, []
@@ -248,6 +264,7 @@ class Service(Pilot):
         for m in self.vehicle.poll(wall_s):
             if fw.handle(m, wall_s):
                 new_odom = True
+            self.forwarder.from_firmware(m, wall_s)  # queued; sent after the control job
         if fw.events:
             self._on_fw_events()
         if fw.statustexts:
@@ -272,6 +289,7 @@ class Service(Pilot):
             self.read_links(wall_s)
         self.sched.run(loop_s, wall_s, loop_jobs)
         self.flush()
+        self.forwarder.flush(self.router)
 
     def tick(self, loop_s: float, wall_s: float) -> None:
         """One control period: links, protocols, controller, setpoint, due telemetry."""

@@ -58,6 +58,7 @@ class Source(Protocol):
     cpu_share: float
     last_u: tuple[float, float]  # the latest command (rad/s, m/s)
     saved_origin: tuple[float, float] | None  # the stored mission's origin
+    forwarder: Any  # router.Forwarder: .battery, the autopilot's SYS_STATUS battery fields
 
 
 class Streams:
@@ -157,7 +158,8 @@ class Streams:
     def sys_status(self) -> Any:
         s = self.src
         ok = not s.drive.odom_lost and s.fw.odom is not None
-        return tm.sys_status(ok, s.cpu_share, s.counters.bad_frames)
+        return tm.sys_status(ok, s.cpu_share, s.counters.bad_frames,
+                             battery=s.forwarder.battery)  # the autopilot's battery, merged
 
     def local_position(self) -> Any:
         o = self.src.fw.odom
