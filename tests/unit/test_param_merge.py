@@ -171,3 +171,34 @@ def test_unsolicited_firmware_change_reaches_every_station():
     out = merge.handle_firmware(fw.value("SCHED_LOOP_RATE"), t)
     assert [(o.dest, o.msg.param_value, o.msg.param_index) for o in out] == [
         (None, 100.0, merge.index_of("SCHED_LOOP_RATE"))]
+
+
+def test_a_firmware_list_that_grows_is_listed_again():
+    """ArduPilot's count goes 1224 -> 1240 on SITL as subsystems start, with new names between
+    old ones: the merge lists it again, and a station's list has the new table only."""
+    many = FW_PARAMS + [(f"XTRA_{i:02d}", float(i)) for i in range(50)]  # > one burst
+    merge, fw, t = rig(many)
+    assert merge.count == len(merge.vfo.store) + 54
+    grown = many[:2] + [("EK3_SRC1_YAW", 1.0)] + many[2:]
+    fw.params, fw.order = dict(grown), [n for n, _ in grown]
+    early = merge.handle_station(rx(GCS, mav.MAVLink_param_request_list_message(1, 1)), t)
+    assert len(early.to_stations) == pm.LIST_BURST  # the old table, being sent
+    # a spontaneous PARAM_VALUE with the new count: the old table is dropped at once
+    assert merge.handle_firmware(fw.value("EK3_SRC1_YAW"), t) == []
+    assert merge.state == pm.FETCH
+    out = merge.poll(t)
+    assert [m.get_type() for m in out.to_firmware] == ["PARAM_REQUEST_LIST"]
+    assert out.to_stations == []  # the half-sent list waits for the new one
+    for m in fw.answer(out.to_firmware):
+        merge.handle_firmware(m, t)
+    assert merge.state == pm.READY and merge.count == len(merge.vfo.store) + 55
+    got = []
+    for _ in range(200):
+        more = merge.poll(t).to_stations
+        if not more:
+            break
+        got += [o.msg for o in more]
+    assert len(got) == merge.count
+    assert {m.param_count for m in got} == {merge.count}
+    assert sorted(m.param_index for m in got) == list(range(merge.count))
+    assert "EK3_SRC1_YAW" in {m.param_id for m in got}

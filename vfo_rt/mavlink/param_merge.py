@@ -75,6 +75,7 @@ class ParamMerge:
         self._lists: deque[tuple[int, Peer]] = deque()  # (merged index, peer) to send
         self._waiting_lists: list[Peer] = []  # asked before the fetch ended
         self._reads: dict[str, list[tuple[Peer, float]]] = {}  # forwarded reads by name
+        self._relist = False  # the firmware's count changed: list it again at poll()
 
     # ---- the merged table ------------------------------------------------------------
     @property
@@ -115,8 +116,13 @@ class ParamMerge:
         count, index = int(msg.param_count), int(msg.param_index)
         known = name in self.fw
         if count != self.fw_count:
+            if self.fw_count is not None:
+                # its list changed size (ArduPilot adds parameters as its subsystems start,
+                # 1224 -> 1240 on SITL): indices may have moved, so it is listed again
+                self._fw_names = {}
+                self._relist = True
+                self.state = FETCH
             self.fw_count = count
-            self._fw_names = {i: n for i, n in self._fw_names.items() if i < count}
         if 0 <= index < count:
             self._fw_names[index] = name
         elif known:
@@ -129,8 +135,8 @@ class ParamMerge:
             if len(self._fw_names) >= count:
                 self._ready()
             return []
-        if self.is_vfo(name):
-            return []  # shadowed: the name means the VFO parameter
+        if self.is_vfo(name) or name not in self._index:
+            return []  # shadowed: the name means the VFO parameter; or not in its list
         peers = [p for p, _ in self._reads.pop(name, [])]
         return [Outgoing(self._value_msg(name), p) for p in peers] or [
             Outgoing(self._value_msg(name), None)]
@@ -187,6 +193,13 @@ class ParamMerge:
 
     def poll(self, now_s: float) -> Routed:
         out = Routed()
+        if self._relist:
+            self._relist = False
+            for _, peer in self._lists:  # a list being sent would mix two tables: restart it
+                if peer not in self._waiting_lists:
+                    self._waiting_lists.append(peer)
+            self._lists.clear()
+            out.to_firmware += self.start(now_s)
         if self.state == FETCH and self._asked_s is not None:
             out.to_firmware += self._fetch_upkeep(now_s)
         for name, asks in list(self._reads.items()):  # unanswered forwarded reads: cache

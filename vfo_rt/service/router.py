@@ -250,7 +250,13 @@ class Forwarder:
                 self.battery = (int(m.voltage_battery), int(m.current_battery),
                                 int(m.battery_remaining))
         elif a == routing.PARAMS and self.fw_params is not None:
-            for o in self.fw_params(m, wall_s):
+            try:
+                outs = self.fw_params(m, wall_s)
+            except Exception:  # a merge bug must not cost the rest of this read
+                log.exception("firmware %s", t)
+                self.stats.dropped += 1
+                return
+            for o in outs:
                 self._queue(self._to_gcs, o)
 
     @staticmethod
