@@ -83,3 +83,9 @@ def test_table_rows_document_every_rule():
     assert all(a in (rt.FORWARD, rt.FORWARD_IDLE, rt.OWNED, rt.PARAMS, rt.MERGED, rt.TEXT, rt.DROP)
                and why for _, _, a, why in rows)
     assert ("station", "MAV_CMD_COMPONENT_ARM_DISARM", rt.OWNED) in [r[:3] for r in rows]
+
+
+def test_the_design_notes_carry_the_table_as_the_code_has_it():
+    from pathlib import Path
+    design = (Path(__file__).resolve().parents[2] / "docs" / "design.md").read_text()
+    assert rt.markdown() in design

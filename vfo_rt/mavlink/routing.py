@@ -48,7 +48,7 @@ FIRMWARE_RULES: dict[str, tuple[str, str]] = {
     # the service's identity and state: its own HEARTBEAT says mode/armed as the service sees it
     "HEARTBEAT": (OWNED, "the service's HEARTBEAT carries mode and armed state"),
     "COMMAND_ACK": (OWNED, "answers to the service's commands; a forwarded command's answer "
-                           "goes to the station that asked (matched by target_system)"),
+                           "goes to the station that asked (its target is the station's ids)"),
     # the VFO telemetry it builds itself from the same pose
     "LOCAL_POSITION_NED": (OWNED, "VFO telemetry (the pose the controller uses)"),
     "ATTITUDE": (OWNED, "VFO telemetry"),
@@ -90,8 +90,8 @@ FIRMWARE_OWNED_PREFIXES: tuple[str, ...] = ("MISSION_",)  # its mission protocol
 
 # ---- from a ground station -------------------------------------------------------------
 STATION_RULES: dict[str, tuple[str, str]] = {
-    "HEARTBEAT": (OWNED, "the station's presence (FS_GCS); the autopilot gets the service's "
-                         "companion heartbeat"),
+    "HEARTBEAT": (OWNED, "the station's presence for the service's FS_GCS; the autopilot "
+                         "gets the service's companion heartbeat only, so one failsafe decides"),
     "SET_MODE": (OWNED, "mode is the service's"),
     "SET_POSITION_TARGET_LOCAL_NED": (DROP, "only the VFO controller drives the rover"),
     "SET_POSITION_TARGET_GLOBAL_INT": (DROP, "only the VFO controller drives the rover"),
@@ -122,9 +122,9 @@ COMMAND_RULES: dict[int, tuple[str, str]] = {
     mav.MAV_CMD_DO_SET_HOME: (OWNED, "the mission frame"),
     mav.MAV_CMD_GET_HOME_POSITION: (OWNED, "the mission frame"),
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (OWNED, "the service's capabilities"),
-    mav.MAV_CMD_SET_MESSAGE_INTERVAL: (OWNED, "for the messages the service owns; the "
-                                              "autopilot's own are forwarded (see message_owner)"),
-    mav.MAV_CMD_REQUEST_MESSAGE: (OWNED, "as SET_MESSAGE_INTERVAL"),
+    mav.MAV_CMD_SET_MESSAGE_INTERVAL: (OWNED, "by the message in param1: those the service "
+                                              "emits it answers, the autopilot's are forwarded"),
+    mav.MAV_CMD_REQUEST_MESSAGE: (OWNED, "as SET_MESSAGE_INTERVAL (AUTOPILOT_VERSION is ours)"),
     mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: (FORWARD_IDLE, "rebooting the autopilot mid-mission "
                                                          "would stop it"),
     mav.MAV_CMD_PREFLIGHT_CALIBRATION: (FORWARD_IDLE, "the rover must be still"),
@@ -205,3 +205,12 @@ def table() -> list[tuple[str, str, str, str]]:
     rows.append((FROM_STATION, "(any other message)", FORWARD, "the autopilot's"))
     rows.append((FROM_FIRMWARE, "(any other message)", FORWARD, "its telemetry"))
     return rows
+
+
+def markdown() -> str:
+    """`table()` as the Markdown table docs/design.md carries (a unit test keeps them equal;
+    regenerate with `python3 -c "from vfo_rt.mavlink import routing; print(routing.markdown())"`)."""
+    lines = ["| from | message / command | action | why |", "|---|---|---|---|"]
+    for source, what, action, why in table():
+        lines.append(f"| {source} | `{what}` | {action} | {why.replace('|', '/')} |")
+    return "\n".join(lines) + "\n"

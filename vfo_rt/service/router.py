@@ -167,6 +167,7 @@ class Router:
 # ---- forwarding between the autopilot and the stations ------------------------------------
 QUEUE_LEN = 512  # per direction; more than this between two flushes is dropped and counted
 _COMMANDS = ("COMMAND_LONG", "COMMAND_INT")
+REFUSAL_TEXT_EVERY = 50
 
 
 @dataclass
@@ -216,7 +217,9 @@ class Forwarder:
         t = m.get_type()
         if action == routing.FORWARD_IDLE and self.driving():
             self.stats.refused_driving += 1
-            out = statustext(mav.MAV_SEVERITY_WARNING, f"{t} refused while driving", src)
+            # said once per REFUSAL_TEXT_EVERY: a joystick sends its MANUAL_CONTROL at 10 Hz+
+            out = statustext(mav.MAV_SEVERITY_WARNING, f"{t} refused while driving", src) if (
+                self.stats.refused_driving % REFUSAL_TEXT_EVERY == 1) else []
             if t in _COMMANDS:
                 ack = mav.MAVLink_command_ack_message(int(m.command), mav.MAV_RESULT_DENIED,
                                                       0, 0, src[0], src[1])
