@@ -115,7 +115,9 @@ def test_service_negotiates_the_rate_ardupilot_grants_without_a_storm(sitl, tmp_
         assert smi[mav.MAVLINK_MSG_ID_ODOMETRY] == 1
         assert smi[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == 2
         assert smi[mav.MAVLINK_MSG_ID_ATTITUDE] == 2
-        assert relay.param_reads.count("SCHED_LOOP_RATE") == 1
+        # read once at most: the parameter merge's fetch of the whole list usually brings it
+        # first (the announcement above says the value was learnt either way)
+        assert relay.param_reads.count("SCHED_LOOP_RATE") <= 1
         assert relay.total() <= 12, relay.commands  # was 5 a second, forever
         assert not any(re.search("Odometry lost", t) for t in gcs.statustexts)
     finally:
