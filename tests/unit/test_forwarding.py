@@ -167,14 +167,16 @@ def test_unsigned_frames_are_not_forwarded_when_signing_is_on():
     key = bytes(range(32))
     r = Rig()
     r.gcs_a.set_signing(make_signing(key, 1))
-    r.station(ST_A, servo_cmd())  # unsigned
+    time_msg = mav.MAVLink_system_time_message(1_700_000_000_000_000, 5)
+    r.station(ST_A, servo_cmd(), time_msg)  # unsigned (SYSTEM_TIME the link itself lets in)
     r.tick()
-    assert not r.servo_cmds()
+    assert not r.servo_cmds() and not r.of(r.to_fw, "SYSTEM_TIME")
     signed = encoder(255, 190)
     signed.signing = make_signing(key, 7)
-    r.station(signed, servo_cmd())
+    r.station(signed, servo_cmd(), mav.MAVLink_system_time_message(1_700_000_000_000_000, 6))
     r.tick()
     assert len(r.servo_cmds()) == 1
+    assert [m.time_boot_ms for m in r.of(r.to_fw, "SYSTEM_TIME")] == [6]
 
 
 def test_moving_commands_are_refused_while_driving():

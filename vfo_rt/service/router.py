@@ -9,8 +9,9 @@ matching rule wins; owned types without a rule are dropped.
 Forwarding (`Forwarder`): a station's message for the autopilot is re-sent on the firmware
 link with the station's own source ids, so the autopilot answers the station (its
 COMMAND_ACK's target is the station's sysid/compid) and takes MANUAL_CONTROL from its
-SYSID_MYGCS; a forwarded message always counts as a write (allow-list), and the link's
-signing check has dropped unsigned frames before the router sees them. The autopilot's
+SYSID_MYGCS; a forwarded message always counts as a write (allow-list), and on a link that
+signs only a signed frame is forwarded (the link drops most unsigned ones before the router
+sees them; the few it lets in unsigned, such as SYSTEM_TIME, stop here). The autopilot's
 telemetry is re-sent to every station (re-packed per link: signed there, sys/comp of the
 service). Both directions are queued while the links are read and sent by `flush()` after the
 control job, so forwarding never delays a setpoint; the queues are bounded.
@@ -113,7 +114,10 @@ class Router:
         if self.fwd is not None:
             action = self.fwd.station_action(m)
             if action in (routing.FORWARD, routing.FORWARD_IDLE):
-                if self.allow is not None and src[0] not in self.allow:
+                # trust as for writes; on a signing link even the few types the service takes
+                # unsigned (SYSTEM_TIME, RADIO_STATUS ...) go on only signed
+                if (self.allow is not None and src[0] not in self.allow) or (
+                        link.signing is not None and not getattr(m, "_signed", False)):
                     self.counters.gcs_refused += 1
                 else:
                     self.outbox += self.fwd.from_station(m, action, src)
@@ -202,7 +206,7 @@ class Forwarder:
     _fw_action: dict[str, str] = field(default_factory=dict)  # classify() per type seen
     _st_action: dict[str, str] = field(default_factory=dict)
 
-    # ---- from a station (the router has checked echo and trust is the router's) --------
+    # ---- from a station (echoes dropped, allow-list checked by the router) ---------------
     def station_action(self, m: Any) -> str:
         t = m.get_type()
         if t in _COMMANDS:  # by command id (and message id for the stream commands)
