@@ -77,8 +77,15 @@ def test_station_messages():
 def test_table_rows_document_every_rule():
     rows = rt.table()
     n = (len(rt.FIRMWARE_RULES) + len(rt.STATION_RULES) + len(rt.COMMAND_RULES)
-         + len(rt.FIRMWARE_OWNED_PREFIXES) + len(rt.STATION_OWNED_PREFIXES))
+         + len(rt.FIRMWARE_OWNED_PREFIXES) + len(rt.STATION_OWNED_PREFIXES)
+         + len(rt.COMMAND_OWNED_PREFIXES) + 4)  # + the defaults, one row each
     assert len(rows) == n
     assert all(a in (rt.FORWARD, rt.FORWARD_IDLE, rt.OWNED, rt.PARAMS, rt.MERGED, rt.TEXT, rt.DROP)
                and why for _, _, a, why in rows)
     assert ("station", "MAV_CMD_COMPONENT_ARM_DISARM", rt.OWNED) in [r[:3] for r in rows]
+
+
+def test_the_design_notes_carry_the_table_as_the_code_has_it():
+    from pathlib import Path
+    design = (Path(__file__).resolve().parents[2] / "docs" / "design.md").read_text()
+    assert rt.markdown() in design

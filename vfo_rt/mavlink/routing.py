@@ -48,7 +48,7 @@ FIRMWARE_RULES: dict[str, tuple[str, str]] = {
     # the service's identity and state: its own HEARTBEAT says mode/armed as the service sees it
     "HEARTBEAT": (OWNED, "the service's HEARTBEAT carries mode and armed state"),
     "COMMAND_ACK": (OWNED, "answers to the service's commands; a forwarded command's answer "
-                           "goes to the station that asked (matched by target_system)"),
+                           "goes to the station that asked (its target is the station's ids)"),
     # the VFO telemetry it builds itself from the same pose
     "LOCAL_POSITION_NED": (OWNED, "VFO telemetry (the pose the controller uses)"),
     "ATTITUDE": (OWNED, "VFO telemetry"),
@@ -82,14 +82,16 @@ FIRMWARE_RULES: dict[str, tuple[str, str]] = {
     "MEMINFO": (FORWARD, "autopilot health"),
     "SYSTEM_TIME": (FORWARD, "GPS time"),
     "VIBRATION": (FORWARD, "autopilot health"),
+    "AHRS2": (DROP, "a second attitude and position estimate would contradict the VFO's"),
+    "AHRS3": (DROP, "as AHRS2"),
     "TIMESYNC": (DROP, "answered per link; a forwarded one would measure the wrong path"),
 }
 FIRMWARE_OWNED_PREFIXES: tuple[str, ...] = ("MISSION_",)  # its mission protocol: never shown
 
 # ---- from a ground station -------------------------------------------------------------
 STATION_RULES: dict[str, tuple[str, str]] = {
-    "HEARTBEAT": (OWNED, "the station's presence (FS_GCS); the autopilot gets the service's "
-                         "companion heartbeat"),
+    "HEARTBEAT": (OWNED, "the station's presence for the service's FS_GCS; the autopilot "
+                         "gets the service's companion heartbeat only, so one failsafe decides"),
     "SET_MODE": (OWNED, "mode is the service's"),
     "SET_POSITION_TARGET_LOCAL_NED": (DROP, "only the VFO controller drives the rover"),
     "SET_POSITION_TARGET_GLOBAL_INT": (DROP, "only the VFO controller drives the rover"),
@@ -120,9 +122,9 @@ COMMAND_RULES: dict[int, tuple[str, str]] = {
     mav.MAV_CMD_DO_SET_HOME: (OWNED, "the mission frame"),
     mav.MAV_CMD_GET_HOME_POSITION: (OWNED, "the mission frame"),
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (OWNED, "the service's capabilities"),
-    mav.MAV_CMD_SET_MESSAGE_INTERVAL: (OWNED, "for the messages the service owns; the "
-                                              "autopilot's own are forwarded (see message_owner)"),
-    mav.MAV_CMD_REQUEST_MESSAGE: (OWNED, "as SET_MESSAGE_INTERVAL"),
+    mav.MAV_CMD_SET_MESSAGE_INTERVAL: (OWNED, "by the message in param1: those the service "
+                                              "emits it answers, the autopilot's are forwarded"),
+    mav.MAV_CMD_REQUEST_MESSAGE: (OWNED, "as SET_MESSAGE_INTERVAL (AUTOPILOT_VERSION is ours)"),
     mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: (FORWARD_IDLE, "rebooting the autopilot mid-mission "
                                                          "would stop it"),
     mav.MAV_CMD_PREFLIGHT_CALIBRATION: (FORWARD_IDLE, "the rover must be still"),
@@ -130,6 +132,11 @@ COMMAND_RULES: dict[int, tuple[str, str]] = {
     mav.MAV_CMD_DO_SET_SERVO: (FORWARD_IDLE, "may move the wheels"),
     mav.MAV_CMD_DO_FLIGHTTERMINATION: (FORWARD, "an emergency stop is always the pilot's"),
 }
+# Families by name: navigation and user way-point commands are mission items (driving is the
+# VFO's); an id this dialect (ArduPilot's own) does not name is unknown to both sides.
+COMMAND_OWNED_PREFIXES: tuple[str, ...] = ("MAV_CMD_NAV_", "MAV_CMD_WAYPOINT_USER_",
+                                           "MAV_CMD_SPATIAL_USER_")
+_COMMAND_NAMES: dict[int, str] = {k: e.name for k, e in mav.enums["MAV_CMD"].items()}
 # SET_MESSAGE_INTERVAL / REQUEST_MESSAGE name a message in param1: those the service emits
 # itself it answers; the others are the autopilot's and forwarded.
 _STREAM_COMMANDS = (mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAV_CMD_REQUEST_MESSAGE)
@@ -166,8 +173,15 @@ def classify(msg: Any, source: str) -> str:
     if name in ("COMMAND_LONG", "COMMAND_INT"):
         cmd = int(msg.command)
         if cmd in _STREAM_COMMANDS:
-            return message_owner(int(msg.param1))
-        return COMMAND_RULES.get(cmd, (FORWARD, ""))[0]
+            p1 = float(msg.param1)
+            # a message id that is no integer: the service's own refusal answers it
+            return message_owner(int(p1)) if p1.is_integer() else OWNED
+        if cmd in COMMAND_RULES:
+            return COMMAND_RULES[cmd][0]
+        cname = _COMMAND_NAMES.get(cmd)
+        if cname is None or cname.startswith(COMMAND_OWNED_PREFIXES):
+            return OWNED  # answered by the service (UNSUPPORTED)
+        return FORWARD
     if name.startswith(STATION_OWNED_PREFIXES):
         return OWNED
     return STATION_RULES.get(name, (FORWARD, ""))[0]
@@ -183,4 +197,20 @@ def table() -> list[tuple[str, str, str, str]]:
     for cmd, (a, w) in COMMAND_RULES.items():
         entry = mav.enums["MAV_CMD"].get(cmd)
         rows.append((FROM_STATION, entry.name if entry else str(cmd), a, w))
+    rows += [(FROM_STATION, p + "*", OWNED, "mission items: driving is the VFO's")
+             for p in COMMAND_OWNED_PREFIXES]
+    rows.append((FROM_STATION, "(a command id the dialect does not name)", OWNED,
+                 "unknown to both: the service answers UNSUPPORTED"))
+    rows.append((FROM_STATION, "(any other command)", FORWARD, "the autopilot's"))
+    rows.append((FROM_STATION, "(any other message)", FORWARD, "the autopilot's"))
+    rows.append((FROM_FIRMWARE, "(any other message)", FORWARD, "its telemetry"))
     return rows
+
+
+def markdown() -> str:
+    """`table()` as the Markdown table docs/design.md carries (a unit test keeps them equal;
+    regenerate with `python3 -c "from vfo_rt.mavlink import routing; print(routing.markdown())"`)."""
+    lines = ["| from | message / command | action | why |", "|---|---|---|---|"]
+    for source, what, action, why in table():
+        lines.append(f"| {source} | `{what}` | {action} | {why.replace('|', '/')} |")
+    return "\n".join(lines) + "\n"
