@@ -257,6 +257,7 @@ class Service(Pilot):
         self._veh_ever_connected = self._veh_connected = True
         log.debug("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz, self.wall.now()))
+        self._send_vehicle(self.param_merge.start(self.wall.now()))
 
     def _streams_settled(self) -> None:
         """The received pose rate is known: the odometry timeout covers three sample periods
@@ -269,7 +270,6 @@ class Service(Pilot):
         if tmo != self._odom_tmo:
             self._odom_tmo = tmo
             log.info("odometry timeout %.3f s (pose rate %s)", tmo, self.fw.rates)
-        self._send_vehicle(self.param_merge.start(self.wall.now()))
 
     def _on_fw_events(self) -> None:
         events, self.fw.events = self.fw.events, []
