@@ -10,7 +10,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.mavlink import streams as st
+from vfo_rt.mavlink import pose_streams as st
 from vfo_rt.mavlink.firmware_side import EV_STREAMS, FirmwareSide
 
 FW = mav.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -1,6 +1,6 @@
 """The firmware side of the service, sans-IO: odometry in, setpoints and upkeep out.
 
-Streams are negotiated (vfo_rt/mavlink/streams.py): each request's COMMAND_ACK is read, a
+Streams are negotiated (vfo_rt/mavlink/pose_streams.py): each request's COMMAND_ACK is read, a
 refused rate falls back to one the firmware grants, retries are bounded and backed off, and the
 sample rate actually received is measured (`rates`) and told to the operator (`stream_texts`).
 
@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.geo import valid_origin
 from vfo_rt.mavlink.other_controllers import OtherControllers
-from vfo_rt.mavlink.streams import Rates, StreamNegotiator
+from vfo_rt.mavlink.pose_streams import Rates, StreamNegotiator
 
 ROVER_HOLD, ROVER_GUIDED = 4, 15
 SETPOINT_TYPE_MASK = 0x05E7  # ArduPilot Rover "velocity + yaw rate": vx, vy, yaw_rate used
