@@ -14,6 +14,8 @@ periods it lost against the nominal rate. At 100 Hz, the rate with targets, the 
 the median of three runs. Rows named "what-if" or "floor" are not the product: they measure a
 proposed change (or the bare platform, in a separate run beside the service, with each
 service overrun matched against the bare loop's stalls) to show what it would give.
+
+The runs are in bench_loop_runs.py, the CPU breakdown and hot path in bench_loop_probes.py.
 """
 
 from __future__ import annotations
@@ -21,17 +23,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import socket
-import subprocess
 import sys
 import tempfile
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 from tools.bench_common import (
     BenchConfig,
@@ -39,407 +34,27 @@ from tools.bench_common import (
     Row,
     Target,
     at_most,
-    lap_items,
     processes,
-    start_sim,
+)
+from tools.bench_loop_probes import (
+    breakdown,
+    hot_path,
+)
+from tools.bench_loop_runs import (
+    RATES,
+    STALL_S,
+    LoopRun,
+    _naive_run,
+    _rig,
+    _run_for,
+    _service_run,
+    bare_clock_run,
+    can_realtime,
+    coinciding,
 )
 from vfo_rt.io import affinity
-from vfo_rt.io.clock import WallClock
-from vfo_rt.mavlink import modes
-from vfo_rt.testing import Harness
 
-RATES = (50.0, 100.0, 200.0, 500.0)
-
-
-@dataclass
-class LoopRun:
-    rate_hz: float
-    seconds: float
-    ticks: int
-    err_p50_s: float
-    err_p99_s: float
-    err_p999_s: float
-    err_max_s: float
-    tick_p50_s: float
-    tick_p99_s: float
-    overruns: int
-    cpu_share: float
-    driving: bool = False
-    interval_p99_s: float = math.nan  # |interval - T|, naive loop only
-    floor: LoopRun | None = None  # a bare clock loop run concurrently in another process
-    # (monotonic time, seconds late): the service's overruns; the bare loop's stalls
-    late: list[tuple[float, float]] = field(default_factory=list)
-    steal_s: float = math.nan  # CPU time the hypervisor took from this VM meanwhile, all CPUs
-
-
-STALL_S = 0.002  # the bare loop woke this late or more: a stall of the machine, not of ours
-
-
-def host_steal_s() -> float:
-    """Machine-wide steal time so far (/proc/stat, 'steal' column of the cpu line): time the
-    hypervisor ran something else while this VM's CPUs wanted to run. nan where unknown."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return math.nan
-
-
-def coinciding(overruns: list[tuple[float, float]], stalls: list[tuple[float, float]],
-               period_s: float) -> int:
-    """How many overruns overlap a stall of the bare loop in time. An overrun (end, late)
-    covers [end - late - period, end]; a stall (start, late) covers [start - late, start]."""
-    n = 0
-    for end, late in overruns:
-        a0, a1 = end - late - period_s, end
-        if any(b - lb <= a1 and a0 <= b for b, lb in stalls):
-            n += 1
-    return n
-
-
-def _rig(procs: Harness, rate_hz: float, state_dir: Path, wall: Any = None,
-         phase_lock: bool | None = None, sim_cpus: str | None = None
-         ) -> tuple[Any, socket.socket]:
-    """A Service flying laps (lap_items) against a fresh real-time vfo-sim; returns (service,
-    telemetry sink).
-    wall: the Service's wall clock (None: its default); phase_lock: None = the default;
-    sim_cpus: vfo-sim --cpus."""
-    from vfo_rt.io.links import open_link
-    from vfo_rt.io.state_store import StateStore
-    from vfo_rt.service.service import COMPANION_COMPID, Service, ServiceConfig
-
-    pin = [f"--cpus={sim_cpus}"] if sim_cpus else []
-    _sim, port = start_sim(procs, f"--odom-rate={rate_hz:g}", *pin, start=(0.0, 0.0, 0.0))
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sink.bind(("127.0.0.1", 0))
-    sink.setblocking(False)
-    StateStore(state_dir).save("mission", {"items": [asdict(i) for i in lap_items()],
-                                           "current": 0})
-    vehicle = open_link(f"tcp:127.0.0.1:{port}", source_system=1,
-                        source_component=COMPANION_COMPID)
-    gcs = open_link(f"udpout:127.0.0.1:{sink.getsockname()[1]}", source_system=1,
-                    source_component=1)
-    extra = {} if phase_lock is None else {"phase_lock": phase_lock}
-    config = ServiceConfig(rate_hz=rate_hz, clock="wall", state_dir=state_dir, **extra)
-    svc = Service(config, vehicle, [gcs], wall=wall)
-    deadline = time.monotonic() + 15.0
-    while svc.fw.odom is None:  # connect, get the streams going
-        if time.monotonic() > deadline:
-            svc.close()
-            raise RuntimeError("no odometry from vfo-sim")
-        _run_for(svc, 0.1)
-    res, why = svc.arm(False)
-    if res != 0:
-        raise RuntimeError(f"arm refused: {why}")
-    res, why = svc.set_mode(modes.AUTO)
-    if res != 0:
-        raise RuntimeError(f"AUTO refused: {why}")
-    _run_for(svc, 1.0)  # firmware in GUIDED and armed, the rover under way
-    _drain(sink)
-    return svc, sink
-
-
-def _run_for(svc: Any, seconds: float) -> None:
-    svc.run(None, max_ticks=svc.counters.ticks + max(1, round(seconds * svc.rate_hz)))
-
-
-def _drain(sock: socket.socket) -> None:
-    try:
-        while True:
-            sock.recv(65536)
-    except BlockingIOError:
-        pass
-
-
-def can_realtime() -> bool:
-    """May this process switch itself to SCHED_FIFO (root or CAP_SYS_NICE)?"""
-    if not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except OSError:
-        return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return True
-
-
-@contextmanager
-def realtime(on: bool) -> Iterator[None]:
-    """SCHED_FIFO priority 10 for this process while inside (the simulator stays SCHED_OTHER:
-    it was started before)."""
-    if not on:
-        yield
-        return
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-
-
-def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = False,
-                 floor: bool = False, placement: str | None = None) -> LoopRun:
-    """The Service's own run() loop for `seconds` (fifo: under SCHED_FIFO, a what-if; floor:
-    with a bare clock loop at the same rate in another process meanwhile, so both see the same
-    machine; placement, a what-if with `vfo-rt run --cpus` / `vfo-sim --cpus`: "own" puts the
-    service on a CPU of its own and the simulator on the others, "shared" both on one CPU)."""
-    allowed = affinity.allowed_cpus()
-    own = max(allowed) if placement and allowed and len(allowed) > 1 else None
-    rest = None
-    if allowed and own is not None:
-        rest = str(own) if placement == "shared" else affinity.format_cpus(allowed - {own})
-    with processes() as procs, tempfile.TemporaryDirectory() as tmp, _pinned(own, allowed):
-        svc, sink = _rig(procs, rate_hz, Path(tmp), wall, sim_cpus=rest)
-        try:
-            svc.stats.reset()
-            n = round(seconds * rate_hz)
-            bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
-                                f"{seconds:g}"], stdout=subprocess.PIPE,
-                               stderr=subprocess.DEVNULL, text=True) if floor else None
-            with realtime(fifo):
-                st0 = host_steal_s()
-                w0, c0 = time.monotonic(), time.process_time()
-                svc.run(None, max_ticks=svc.counters.ticks + n)
-                w1, c1 = time.monotonic(), time.process_time()
-                st1 = host_steal_s()
-            s = svc.stats.summary()
-            run = LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
-                          s["err_max_s"], s["tick_p50_s"], s["tick_p99_s"], int(s["overruns"]),
-                          (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)),
-                          late=list(svc.loop.deadlines.recent_overruns), steal_s=st1 - st0)
-            if bare is not None:
-                out, _ = bare.communicate(timeout=seconds + 30)
-                run.floor = LoopRun(**json.loads(out))
-            return run
-        finally:
-            svc.close()
-            sink.close()
-
-
-@contextmanager
-def _pinned(cpu: int | None, allowed: frozenset[int] | None) -> Iterator[None]:
-    """This process on `cpu` while inside (None: unchanged), back to `allowed` afterwards."""
-    if cpu is None or allowed is None:
-        yield
-        return
-    affinity.pin_process(frozenset({cpu}))
-    try:
-        yield
-    finally:
-        affinity.pin_process(allowed)
-
-
-def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
-    from vfo_rt.io.clock import LoopStats
-
-    T = 1.0 / rate_hz
-    with processes() as procs, tempfile.TemporaryDirectory() as tmp:
-        svc, sink = _rig(procs, rate_hz, Path(tmp))
-        try:
-            n = round(seconds * rate_hz)
-            stats = LoopStats(T, capacity=n)
-            starts = []
-            mono, sleep, tick = time.monotonic, time.sleep, svc.tick
-            w0, c0 = mono(), time.process_time()
-            for k in range(n):
-                start = mono()
-                tick(start, start)
-                stats.record(start - (w0 + k * T), mono() - start)
-                starts.append(start)
-                sleep(T)
-            w1, c1 = mono(), time.process_time()
-            s = stats.summary()
-            lost = max(0, math.floor((starts[-1] - w0) / T) + 1 - n)
-            jitter = sorted(abs(b - a - T) for a, b in zip(starts, starts[1:]))
-            return LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
-                           s["err_max_s"], s["tick_p50_s"], s["tick_p99_s"], lost,
-                           (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)),
-                           jitter[min(len(jitter) - 1, math.ceil(0.99 * len(jitter)) - 1)])
-        finally:
-            svc.close()
-            sink.close()
-
-
-def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
-    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O."""
-    from vfo_rt.io.clock import Deadlines, LoopStats
-    wall = WallClock()
-    T = 1.0 / rate_hz
-    n = round(seconds * rate_hz)
-    stats = LoopStats(T, capacity=n)
-    stalls: list[tuple[float, float]] = []
-    w0, c0 = time.monotonic(), time.process_time()
-    dl = stats.deadlines = Deadlines(T, wall.now())
-    for _ in range(n):
-        target = dl.next()
-        wall.sleep_until(target)
-        start = wall.now()
-        stats.record(start - target, 0.0)
-        if start - target >= STALL_S:
-            stalls.append((start, start - target))
-        dl.after_tick(wall.now())
-    w1, c1 = time.monotonic(), time.process_time()
-    s = stats.summary()
-    return LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
-                   s["err_max_s"], 0.0, 0.0, int(s["overruns"]), (c1 - c0) / (w1 - w0),
-                   late=stalls)
-
-
-def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
-    """Where the loop's CPU goes, per tick: (CPU us per tick of the tick's parts, the reads
-    between ticks, the clock's waiting and spinning and the rest, measured by wrapping them
-    with thread_time(); cProfile's split by category from a second run, as text)."""
-    import cProfile
-    import pstats
-
-    from tools.bench_profile import describe
-
-    with processes() as procs, tempfile.TemporaryDirectory() as tmp:
-        svc, sink = _rig(procs, rate_hz, Path(tmp))
-        try:
-            acc: dict[str, float] = {}
-            state = {"in_tick": False, "clock_depth": 0}
-            cpu = time.thread_time
-
-            def timed(name: str, fn: Any, where: str = "") -> Any:
-                def wrapper(*args: Any) -> Any:
-                    t0 = cpu()
-                    try:
-                        return fn(*args)
-                    finally:
-                        key = (f"tick: {name}" if state["in_tick"] else f"between ticks: {name}"
-                               ) if where == "both" else name
-                        acc[key] = acc.get(key, 0.0) + cpu() - t0
-                return wrapper
-
-            def clock_fn(fn: Any) -> Any:  # outermost call only (wait_readable calls sleep_until)
-                def wrapper(*args: Any) -> Any:
-                    state["clock_depth"] += 1
-                    t0 = cpu()
-                    try:
-                        return fn(*args)
-                    finally:
-                        state["clock_depth"] -= 1
-                        if state["clock_depth"] == 0:
-                            k = "between ticks: select + spin (WallClock)"
-                            acc[k] = acc.get(k, 0.0) + cpu() - t0
-                return wrapper
-
-            def tick_fn(fn: Any) -> Any:
-                def wrapper(*args: Any) -> Any:
-                    state["in_tick"] = True
-                    t0 = cpu()
-                    try:
-                        return fn(*args)
-                    finally:
-                        state["in_tick"] = False
-                        acc["tick total"] = acc.get("tick total", 0.0) + cpu() - t0
-                return wrapper
-
-            svc.read_links = timed("read_links (poll, decode, dispatch)", svc.read_links, "both")
-            for e in svc.sched.entries:
-                e.fn = timed(f"tick: job {e.task.name}", e.fn)
-            svc.tick = tick_fn(svc.tick)
-            svc.wall.wait_readable = clock_fn(svc.wall.wait_readable)
-            svc.wall.sleep_until = clock_fn(svc.wall.sleep_until)
-            n = round(seconds * rate_hz)
-            c0 = cpu()
-            svc.run(None, max_ticks=svc.counters.ticks + n)
-            total = cpu() - c0
-            parts = {k: v for k, v in acc.items() if k.startswith("tick: ")}
-            out = {k: v / n * 1e6 for k, v in acc.items()}
-            out["tick: rest (scheduler, flush)"] = (acc["tick total"] - sum(parts.values())) / n * 1e6
-            out["loop bookkeeping (stats, deadlines, phase lock)"] = (
-                total - acc["tick total"] - sum(v for k, v in acc.items()
-                                                if k.startswith("between ticks"))) / n * 1e6
-            out["all"] = total / n * 1e6
-            del svc.read_links, svc.tick, svc.wall.wait_readable, svc.wall.sleep_until
-            prof = cProfile.Profile(time.process_time)
-            prof.enable()
-            svc.run(None, max_ticks=svc.counters.ticks + n)
-            prof.disable()
-            text = describe(pstats.Stats(prof), per=n, unit="us/tick")
-        finally:
-            svc.close()
-            sink.close()
-    return out, text
-
-
-def hot_path(repeats: int = 7, n: int = 2000) -> dict[str, float]:
-    """CPU us per operation of the per-tick hot path, each alone (no network, no scheduler):
-    decode one ODOMETRY frame (pymavlink parser, as links.py feeds it), take the sample
-    (FirmwareSide.handle), one controller step (SimA), build + pack the setpoint, and send its
-    bytes on a TCP loopback socket."""
-    from pymavlink.dialects.v20 import ardupilotmega as mav
-
-    from tools.bench_common import sima_plan
-    from tools.bench_control import sima_poses
-    from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
-    from vfo_rt.mavlink.firmware_side import FirmwareSide
-
-    enc = mav.MAVLink(None, 1, 1)
-    odom = mav.MAVLink_odometry_message(
-        123_456_000, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, -3.2, 3.1, 0.0,
-        [0.99, 0.0, 0.0, 0.1], 0.4, 0.0, 0.0, 0.0, 0.0, 0.3, [math.nan] + [0.0] * 20,
-        [math.nan] + [0.0] * 20, 0, mav.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
-    frame = bytes(odom.pack(enc))
-    dec = mav.MAVLink(None, 1, 191)
-    dec.robust_parsing = True
-    fw = FirmwareSide(1)
-    msg = dec.parse_buffer(frame)[0]
-    plan = sima_plan()
-    poses = sima_poses()[:n]
-    cfg = ControllerConfig(limits=Limits(omega_max_radps=2.0))
-    out_enc = mav.MAVLink(None, 1, 191)
-    wire = bytes(fw.setpoint(0.1, 0.4, 123456).pack(out_enc))
-    server = socket.create_server(("127.0.0.1", 0))
-    client = socket.create_connection(server.getsockname())
-    client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    peer, _ = server.accept()
-    peer.setblocking(False)
-
-    def per_op(fn: Any) -> float:
-        t0 = time.process_time_ns()
-        fn()
-        return (time.process_time_ns() - t0) / n / 1e3
-
-    def decode() -> None:
-        for _ in range(n):
-            dec.parse_buffer(frame)
-
-    def take() -> None:
-        for _ in range(n):
-            fw.handle(msg, 1.0)
-
-    def control() -> None:
-        step = VfoController(plan, cfg).step
-        for t, th, x, y in poses:
-            step(t, th, x, y)
-
-    def encode() -> None:
-        for _ in range(n):
-            fw.setpoint(0.1, 0.4, 123456).pack(out_enc)
-
-    def send() -> None:
-        for i in range(n):
-            client.send(wire)
-            if i % 64 == 63:
-                _drain(peer)
-
-    try:
-        fns = {"decode ODOMETRY frame": decode, "FirmwareSide.handle": take,
-               "VfoController.step": control, "build + pack setpoint": encode,
-               "send setpoint (TCP)": send}
-        got: dict[str, list[float]] = {k: [] for k in fns}
-        for _ in range(repeats):
-            for k, fn in fns.items():
-                got[k].append(per_op(fn))
-                _drain(peer)
-    finally:
-        for sck in (client, peer, server):
-            sck.close()
-    return {k: sorted(v)[len(v) // 2] for k, v in got.items()}
+__all__ = ["LoopRun", "bare_clock_run", "bench_loop", "bench_odom_age", "coinciding", "main", "median_run"]
 
 
 def _seconds(cfg: BenchConfig) -> float:

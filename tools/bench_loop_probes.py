@@ -1,0 +1,176 @@
+"""The loop benchmark's probes (see tools/bench_loop.py): where the loop's CPU goes per tick
+(breakdown) and the per-tick hot path's operations each alone (hot_path).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tools.bench_common import processes
+from tools.bench_loop_runs import (
+    _drain,
+    _rig,
+)
+
+
+def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
+    """Where the loop's CPU goes, per tick: (CPU us per tick of the tick's parts, the reads
+    between ticks, the clock's waiting and spinning and the rest, measured by wrapping them
+    with thread_time(); cProfile's split by category from a second run, as text)."""
+    import cProfile
+    import pstats
+
+    from tools.bench_profile import describe
+
+    with processes() as procs, tempfile.TemporaryDirectory() as tmp:
+        svc, sink = _rig(procs, rate_hz, Path(tmp))
+        try:
+            acc: dict[str, float] = {}
+            state = {"in_tick": False, "clock_depth": 0}
+            cpu = time.thread_time
+
+            def timed(name: str, fn: Any, where: str = "") -> Any:
+                def wrapper(*args: Any) -> Any:
+                    t0 = cpu()
+                    try:
+                        return fn(*args)
+                    finally:
+                        key = (f"tick: {name}" if state["in_tick"] else f"between ticks: {name}"
+                               ) if where == "both" else name
+                        acc[key] = acc.get(key, 0.0) + cpu() - t0
+                return wrapper
+
+            def clock_fn(fn: Any) -> Any:  # outermost call only (wait_readable calls sleep_until)
+                def wrapper(*args: Any) -> Any:
+                    state["clock_depth"] += 1
+                    t0 = cpu()
+                    try:
+                        return fn(*args)
+                    finally:
+                        state["clock_depth"] -= 1
+                        if state["clock_depth"] == 0:
+                            k = "between ticks: select + spin (WallClock)"
+                            acc[k] = acc.get(k, 0.0) + cpu() - t0
+                return wrapper
+
+            def tick_fn(fn: Any) -> Any:
+                def wrapper(*args: Any) -> Any:
+                    state["in_tick"] = True
+                    t0 = cpu()
+                    try:
+                        return fn(*args)
+                    finally:
+                        state["in_tick"] = False
+                        acc["tick total"] = acc.get("tick total", 0.0) + cpu() - t0
+                return wrapper
+
+            svc.read_links = timed("read_links (poll, decode, dispatch)", svc.read_links, "both")
+            for e in svc.sched.entries:
+                e.fn = timed(f"tick: job {e.task.name}", e.fn)
+            svc.tick = tick_fn(svc.tick)
+            svc.wall.wait_readable = clock_fn(svc.wall.wait_readable)
+            svc.wall.sleep_until = clock_fn(svc.wall.sleep_until)
+            n = round(seconds * rate_hz)
+            c0 = cpu()
+            svc.run(None, max_ticks=svc.counters.ticks + n)
+            total = cpu() - c0
+            parts = {k: v for k, v in acc.items() if k.startswith("tick: ")}
+            out = {k: v / n * 1e6 for k, v in acc.items()}
+            out["tick: rest (scheduler, flush)"] = (acc["tick total"] - sum(parts.values())) / n * 1e6
+            out["loop bookkeeping (stats, deadlines, phase lock)"] = (
+                total - acc["tick total"] - sum(v for k, v in acc.items()
+                                                if k.startswith("between ticks"))) / n * 1e6
+            out["all"] = total / n * 1e6
+            del svc.read_links, svc.tick, svc.wall.wait_readable, svc.wall.sleep_until
+            prof = cProfile.Profile(time.process_time)
+            prof.enable()
+            svc.run(None, max_ticks=svc.counters.ticks + n)
+            prof.disable()
+            text = describe(pstats.Stats(prof), per=n, unit="us/tick")
+        finally:
+            svc.close()
+            sink.close()
+    return out, text
+
+
+def hot_path(repeats: int = 7, n: int = 2000) -> dict[str, float]:
+    """CPU us per operation of the per-tick hot path, each alone (no network, no scheduler):
+    decode one ODOMETRY frame (pymavlink parser, as links.py feeds it), take the sample
+    (FirmwareSide.handle), one controller step (SimA), build + pack the setpoint, and send its
+    bytes on a TCP loopback socket."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from tools.bench_common import sima_plan
+    from tools.bench_control import sima_poses
+    from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
+    from vfo_rt.mavlink.firmware_side import FirmwareSide
+
+    enc = mav.MAVLink(None, 1, 1)
+    odom = mav.MAVLink_odometry_message(
+        123_456_000, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, -3.2, 3.1, 0.0,
+        [0.99, 0.0, 0.0, 0.1], 0.4, 0.0, 0.0, 0.0, 0.0, 0.3, [math.nan] + [0.0] * 20,
+        [math.nan] + [0.0] * 20, 0, mav.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+    frame = bytes(odom.pack(enc))
+    dec = mav.MAVLink(None, 1, 191)
+    dec.robust_parsing = True
+    fw = FirmwareSide(1)
+    msg = dec.parse_buffer(frame)[0]
+    plan = sima_plan()
+    poses = sima_poses()[:n]
+    cfg = ControllerConfig(limits=Limits(omega_max_radps=2.0))
+    out_enc = mav.MAVLink(None, 1, 191)
+    wire = bytes(fw.setpoint(0.1, 0.4, 123456).pack(out_enc))
+    server = socket.create_server(("127.0.0.1", 0))
+    client = socket.create_connection(server.getsockname())
+    client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    peer, _ = server.accept()
+    peer.setblocking(False)
+
+    def per_op(fn: Any) -> float:
+        t0 = time.process_time_ns()
+        fn()
+        return (time.process_time_ns() - t0) / n / 1e3
+
+    def decode() -> None:
+        for _ in range(n):
+            dec.parse_buffer(frame)
+
+    def take() -> None:
+        for _ in range(n):
+            fw.handle(msg, 1.0)
+
+    def control() -> None:
+        step = VfoController(plan, cfg).step
+        for t, th, x, y in poses:
+            step(t, th, x, y)
+
+    def encode() -> None:
+        for _ in range(n):
+            fw.setpoint(0.1, 0.4, 123456).pack(out_enc)
+
+    def send() -> None:
+        for i in range(n):
+            client.send(wire)
+            if i % 64 == 63:
+                _drain(peer)
+
+    try:
+        fns = {"decode ODOMETRY frame": decode, "FirmwareSide.handle": take,
+               "VfoController.step": control, "build + pack setpoint": encode,
+               "send setpoint (TCP)": send}
+        got: dict[str, list[float]] = {k: [] for k in fns}
+        for _ in range(repeats):
+            for k, fn in fns.items():
+                got[k].append(per_op(fn))
+                _drain(peer)
+    finally:
+        for sck in (client, peer, server):
+            sck.close()
+    return {k: sorted(v)[len(v) // 2] for k, v in got.items()}
+
+
