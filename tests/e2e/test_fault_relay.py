@@ -1,4 +1,4 @@
-"""The fault relays (tools/fault_relay.py) with plain loopback sockets."""
+"""The fault relays (tools/fault_relay/) with plain loopback sockets."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Reliability scenarios (tools/reliability.py) at small sizes: real simulator and service
+"""Reliability scenarios (tools/reliability/) at small sizes: real simulator and service
 processes on loopback with injected faults. The report script runs them with more trials."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The reliability report's pure helpers (tools/reliability.py): random missions, the stored-
+"""The reliability report's pure helpers (tools/reliability/): random missions, the stored-
 mission comparison, loop-statistics parsing and the table."""
 
 from __future__ import annotations
