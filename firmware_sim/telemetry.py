@@ -14,7 +14,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from firmware_sim.sensor import Sample
+from vfo_rt.core.sensor import Sample
 from vfo_rt.core.unicycle import wrap_pi
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink import telemetry as shared

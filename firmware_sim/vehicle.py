@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from firmware_sim import telemetry as tm
-from firmware_sim.plant import Plant
-from firmware_sim.sensor import OdometrySensor, Sample
 from firmware_sim.streams import DATA_STREAMS, ODOMETRY, Streams
+from vfo_rt.core.plant import Plant
+from vfo_rt.core.sensor import OdometrySensor, Sample
 from vfo_rt.mavlink.mission_server import MissionServer
 
 MODES = frozenset(tm.MODE_NAMES)

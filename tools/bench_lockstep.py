@@ -109,8 +109,8 @@ def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
 
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from firmware_sim.sensor import Sample
     from firmware_sim.telemetry import odometry
+    from vfo_rt.core.sensor import Sample
     from vfo_rt.mavlink.firmware_side import FirmwareSide
 
     tx = mav.MAVLink(None, 1, 1)

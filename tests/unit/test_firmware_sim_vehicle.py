@@ -7,11 +7,11 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from firmware_sim.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
-from firmware_sim.sensor import OdometrySensor, SensorParams
 from firmware_sim.streams import Streams
 from firmware_sim.vehicle import Vehicle, VehicleConfig
 from vfo_rt.core.geo import latlon_to_ned, ned_to_latlon
+from vfo_rt.core.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
+from vfo_rt.core.sensor import OdometrySensor, SensorParams
 from vfo_rt.core.unicycle import step_exact
 
 GCS = (255, 190)

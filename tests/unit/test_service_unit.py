@@ -17,8 +17,8 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from firmware_sim.plant import IdealPlant
 from firmware_sim.vehicle import Vehicle, VehicleConfig
+from vfo_rt.core.plant import IdealPlant
 from vfo_rt.io.clock import SimClock
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink.modes import AUTO, GUIDED, HOLD
