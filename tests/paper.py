@@ -34,3 +34,12 @@ def paper_plan(sim: str) -> Plan:
 def start_pose() -> tuple[float, float, float]:
     q = tables()["initial_pose"]
     return q["theta"], q["x"], q["y"]
+
+
+def set_paper_params(gcs: object) -> None:
+    """Put a running service in the paper's setting (its profile and final stage, limits off):
+    the service's defaults are the practical ones since issue 14."""
+    from vfo_rt.mavlink.params import PAPER_PARAMS
+
+    for name, value in PAPER_PARAMS.items():
+        gcs.ensure_param(name, float(value))  # type: ignore[attr-defined]

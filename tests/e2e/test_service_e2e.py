@@ -11,7 +11,7 @@ from dataclasses import replace
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.paper import tables
+from tests.paper import set_paper_params, tables
 from vfo_rt.cli.mission_client import MissionTransferError, download, upload
 from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
@@ -39,6 +39,8 @@ def rig(tmp_path):
 
 
 def fly(gcs: GroundStation, mission: str, profile: int = 0) -> dict[int, float]:
+    if profile == 0:
+        set_paper_params(gcs)
     assert gcs.set_param("VFO_PROFILE", profile).param_value == profile
     upload(gcs.conn, read_mission_file(builtin_mission(mission)))
     assert gcs.arm().result == mav.MAV_RESULT_ACCEPTED

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.paper import tables
+from tests.paper import set_paper_params, tables
 from vfo_rt.cli.mission_client import upload
 from vfo_rt.mavlink import modes
 from vfo_rt.mission.files import builtin_mission, read_mission_file
@@ -83,6 +83,7 @@ def test_sim_a_in_lockstep_over_a_serial_line(modem):
                                     "--no-state")
         gcs = GroundStation(gport)
         gcs.wait_heartbeat()
+        set_paper_params(gcs)
         assert gcs.set_param("VFO_PROFILE", 0).param_value == 0
         items = read_mission_file(builtin_mission("simA"))
         upload(gcs.conn, items)

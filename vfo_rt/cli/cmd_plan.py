@@ -7,11 +7,14 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
+from vfo_rt.cli.sim_plant import add_plant_options, make_plant
 from vfo_rt.core.controller import LIMIT_NAMES, PROFILES
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.simulation import simulate
 from vfo_rt.core.vfo import ControllerConfig, Limits
+from vfo_rt.mavlink.params import PARAM_DEFS
 from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
 from vfo_rt.mission.route import (
     CMD_WAYPOINT,
@@ -51,20 +54,61 @@ def add_method_options(p: argparse.ArgumentParser) -> None:
                    help="start pose (rad, m, m); default: the home row's position, heading 0")
 
 
+def _default(name: str) -> float:
+    """The service's default of parameter `name`: simulate drives as the service would."""
+    return float(next(d.default for d in PARAM_DEFS if d.name == name))
+
+
+# What --paper (and the built-in simA/simB) means: the paper's setting, limits off.
+PAPER_DRIVE = {"rate": 100.0, "profile": "paper", "yaw_tol": 1e-3, "wmax": 0.0, "vmax": 0.0,
+               "lag_tau": 0.0, "settle": 0.0, "reverse": True}
+
+
 def add_drive_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("driving")
-    g.add_argument("--rate", type=float, default=100.0, help="control rate, Hz (100)")
+    g = p.add_argument_group("driving (defaults: the service's parameters; --paper: the paper's)")
+    g.add_argument("--paper", action="store_true",
+                   help="the paper's setting: 100 Hz, profile paper, yaw tolerance 1e-3, limits "
+                        "off, reversing allowed, the paper's final stage (default for simA/simB)")
+    g.add_argument("--rate", type=float, default=None,
+                   help=f"control rate, Hz (VFO_RATE_HZ, {_default('VFO_RATE_HZ'):g})")
     g.add_argument("--profile", choices=PROFILES, default=None,
                    help="speed profile: paper = eq. (45), decel = deceleration-limited last "
-                        "segment (default: paper for the built-in simA/simB, decel otherwise)")
-    g.add_argument("--a-dec", type=float, default=0.5, help="deceleration of 'decel', m/s^2 (0.5)")
-    g.add_argument("--yaw-tol", type=float, default=1e-3,
-                   help="final orientation error that completes the mission, rad (1e-3)")
-    g.add_argument("--wmax", type=float, default=0.0, help="yaw-rate limit, rad/s (0 = off)")
-    g.add_argument("--vmax", type=float, default=0.0, help="speed limit, m/s (0 = off)")
-    g.add_argument("--track-width", type=float, default=0.0, help="track width, m (0 = off)")
-    g.add_argument("--wheel-max", type=float, default=0.0, help="max wheel speed, m/s (0 = off)")
+                        "segment (VFO_PROFILE)")
+    g.add_argument("--a-dec", type=float, default=_default("VFO_ACCEL_DEC"),
+                   help="deceleration of 'decel', m/s^2 (VFO_ACCEL_DEC)")
+    g.add_argument("--lag-tau", type=float, default=None,
+                   help=f"vehicle response lag, s (VFO_LAG_TAU, {_default('VFO_LAG_TAU'):g})")
+    g.add_argument("--settle", type=float, default=None,
+                   help="at rest in tolerance this long completes, s; 0 = the paper's final "
+                        f"stage (VFO_SETTLE_T, {_default('VFO_SETTLE_T'):g})")
+    g.add_argument("--reverse", type=int, choices=(0, 1), default=None,
+                   help="1: may back up inside a forward segment (VFO_REVERSE)")
+    g.add_argument("--yaw-tol", type=float, default=None,
+                   help=f"final orientation tolerance, rad (VFO_YAW_TOL, {_default('VFO_YAW_TOL'):g})")
+    g.add_argument("--wmax", type=float, default=None,
+                   help=f"yaw-rate limit, rad/s, 0 = off (VFO_WMAX, {_default('VFO_WMAX'):g})")
+    g.add_argument("--vmax", type=float, default=None,
+                   help=f"speed limit, m/s, 0 = off (VFO_VMAX, {_default('VFO_VMAX'):g})")
+    g.add_argument("--track-width", type=float, default=_default("VFO_TRACK_W"),
+                   help="track width of the wheel-speed limit, m, 0 = off (VFO_TRACK_W)")
+    g.add_argument("--wheel-max", type=float, default=_default("VFO_WHEEL_MAX"),
+                   help="max wheel rim speed, m/s, 0 = off (VFO_WHEEL_MAX)")
     g.add_argument("--t-max", type=float, default=600.0, help="give up after this long, s (600)")
+    add_plant_options(p)
+
+
+def drive_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The driving options resolved: given > paper (--paper, simA/simB) > service defaults."""
+    paper = args.paper or Path(str(args.mission)).stem.lower() in PAPER_MISSIONS
+    service = {"rate": _default("VFO_RATE_HZ"),
+               "profile": "paper" if _default("VFO_PROFILE") == 0 else "decel",
+               "yaw_tol": _default("VFO_YAW_TOL"), "wmax": _default("VFO_WMAX"),
+               "vmax": _default("VFO_VMAX"), "lag_tau": _default("VFO_LAG_TAU"),
+               "settle": _default("VFO_SETTLE_T"), "reverse": _default("VFO_REVERSE") == 1}
+    base = PAPER_DRIVE if paper else service
+    out = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in base.items()}
+    out["reverse"] = bool(out["reverse"])
+    return out
 
 
 def add_axes_option(p: argparse.ArgumentParser) -> None:
@@ -95,10 +139,6 @@ def load_route(args: argparse.Namespace) -> tuple[Route, tuple[float, float, flo
     if route.plan is None:
         raise RouteError(None, 0, "the mission has no way-points")
     return route, start
-
-
-def default_profile(mission: str) -> str:
-    return "paper" if Path(str(mission)).stem.lower() in PAPER_MISSIONS else "decel"
 
 
 def _fail(msg: str) -> int:
@@ -152,24 +192,29 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     try:
         route, start = load_route(args)
+        d = drive_settings(args)
         cfg = ControllerConfig(
             k1=args.k1,
-            profile=args.profile or default_profile(args.mission),
+            profile=d["profile"],
             a_dec_mps2=args.a_dec,
-            yaw_tol_rad=args.yaw_tol,
-            limits=Limits(args.wmax, args.vmax, args.track_width, args.wheel_max),
+            yaw_tol_rad=d["yaw_tol"],
+            limits=Limits(d["wmax"], d["vmax"], args.track_width, args.wheel_max),
+            lag_tau_s=d["lag_tau"], allow_reverse=d["reverse"], settle_s=d["settle"],
+            settle_speed_mps=_default("VFO_SETTLE_V"), settle_rate_radps=_default("VFO_SETTLE_W"),
         )
-    except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
+        plant, sensor = make_plant(args, start)
+    except (OSError, MissionFileError, RouteError, VfoInputError, ValueError) as exc:
         return _fail_load(args, exc)
-    if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
-        return _fail(f"--rate must be in [1, 10000] Hz, got {args.rate}")
+    rate = d["rate"]
+    if not (math.isfinite(rate) and 1.0 <= rate <= 10000.0):
+        return _fail(f"--rate must be in [1, 10000] Hz, got {rate}")
     p = route.plan
     assert p is not None
-    res = simulate(p, cfg, start_pose=start, rate_hz=args.rate, t_max_s=args.t_max,
-                   record=bool(getattr(args, "plot", None)))
+    res = simulate(p, cfg, start_pose=start, rate_hz=rate, t_max_s=args.t_max,
+                   record=bool(getattr(args, "plot", None)), plant=plant, sensor=sensor)
     out = {
         "profile": cfg.profile,
-        "rate_hz": args.rate,
+        "rate_hz": rate,
         "waypoints": [{"index": i, "seq": seq, "passed_s": t} for i, seq, t in res.passed],
         "complete": res.complete,
         "mission_time_s": res.mission_time_s,
@@ -184,13 +229,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"profile {cfg.profile}, {args.rate:g} Hz, limits "
+        print(f"profile {cfg.profile}, {rate:g} Hz, limits "
               f"{'off' if cfg.limits == Limits() else cfg.limits}")
         print(f"{'wp':>3} {'seq':>4} {'passed_s':>9}")
         for w in out["waypoints"]:
             print(f"{w['index']:>3} {w['seq']:>4} {w['passed_s']:>9.2f}")
         print(f"mission time (last way-point passed): {res.mission_time_s:.2f} s; "
-              f"final orientation reached at {res.end_time_s:.2f} s")
+              f"complete at {res.end_time_s:.2f} s")
         print(f"final pose: theta {res.final_pose[0]:.4f} rad, x {res.final_pose[1]:.4f} m, "
               f"y {res.final_pose[2]:.4f} m")
         print(f"final errors: position {res.final_position_error_m:.4f} m, orientation "

@@ -18,12 +18,13 @@ import math
 from dataclasses import dataclass
 from math import atan2, cos, hypot, isfinite, sin, sqrt
 
+from vfo_rt.core.arrival import Settle, arrival_speed, lag_gain
 from vfo_rt.core.planner import Plan, VfoInputError, check_gains
 
 PI = math.pi
 TWO_PI = 2.0 * math.pi
 PROFILE_PAPER = "paper"  # rho of (45)
-PROFILE_DECEL = "decel"  # u2 = min(U2, sqrt(2 a_dec ||e_N||)) cos(alpha) on the last segment
+PROFILE_DECEL = "decel"  # u2 = arrival_speed(U2, a_dec, lag, ||e_N||) cos(alpha), last segment
 PROFILES = (PROFILE_PAPER, PROFILE_DECEL)
 
 # Which limit scaled the last command (Status.limit).
@@ -58,6 +59,14 @@ class ControllerConfig:
     a_dec_mps2: float = 0.5  # deceleration of the decel profile
     yaw_tol_rad: float = 1e-3  # final orientation error that completes the mission
     limits: Limits = Limits()
+    lag_tau_s: float = 0.0  # the plant's response lag (decel profile and final-stage gains)
+    allow_reverse: bool = True  # False: u2 never opposes the segment's direction sgnU2_i
+    # Final stage. settle_s = 0: the paper's (u2 = 0, complete at the first sample with the
+    # yaw in tolerance). settle_s > 0: regulate to the pose, complete once at rest in
+    # tolerance for settle_s (mean speed/turn rate below the thresholds), and keep holding.
+    settle_s: float = 0.0
+    settle_speed_mps: float = 0.02
+    settle_rate_radps: float = 0.05
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.k1) and self.k1 > 0.0):
@@ -68,6 +77,10 @@ class ControllerConfig:
             raise VfoInputError(None, "a_dec must be > 0", f"{self.a_dec_mps2}")
         if not (math.isfinite(self.yaw_tol_rad) and self.yaw_tol_rad > 0.0):
             raise VfoInputError(None, "yaw tolerance must be > 0", f"{self.yaw_tol_rad}")
+        for name in ("lag_tau_s", "settle_s", "settle_speed_mps", "settle_rate_radps"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise VfoInputError(None, f"{name} must be >= 0", f"{v}")
 
 
 class Status:
@@ -134,6 +147,11 @@ class VfoController:
         self._decel = cfg.profile == PROFILE_DECEL
         self._a_dec = cfg.a_dec_mps2
         self._yaw_tol = cfg.yaw_tol_rad
+        self._lag = cfg.lag_tau_s
+        self._rev = cfg.allow_reverse
+        self._settle = (Settle(cfg.settle_s, cfg.settle_speed_mps, cfg.settle_rate_radps)
+                        if cfg.settle_s > 0.0 else None)
+        self._k1_final = lag_gain(cfg.k1, cfg.lag_tau_s)
         lim = cfg.limits
         # The limits as plain floats for the per-step check (0 = off).
         self._wmax = lim.omega_max_radps
@@ -168,6 +186,8 @@ class VfoController:
         self._tha: float | None = None  # continuous theta_a
         self._px = self._py = math.nan  # last position (for the pass-through test)
         self._rho_n: float | None = None  # rho_N of (45), fixed when segment N starts
+        if self._settle is not None:
+            self._settle.reset()
         self._go_to(segment, None)
 
     def replace_plan(self, plan: Plan, segment: int) -> None:
@@ -185,6 +205,8 @@ class VfoController:
         if not 1 <= segment <= self._n:
             raise VfoInputError(segment, f"segment must be in 1..{self._n}")
         self._rho_n = None
+        if self._settle is not None:
+            self._settle.reset()
         self._go_to(segment, None)
         st = self.status
         st.segment, st.final_stage, st.complete = segment, False, False
@@ -235,7 +257,7 @@ class VfoController:
             self._seg_start = (x_m, y_m)
 
         if st.final_stage:
-            return self._final(theta_rad)
+            return self._final(t_s, theta_rad, x_m, y_m)
 
         xt, yt, ks, sgn, eps, u2c, gtx, gty, last, _seq = self._cur
         ex = xt - x_m
@@ -249,7 +271,7 @@ class VfoController:
         if ne <= eps or (dd > 0.0 and ne <= eps + sqrt(dd)
                          and self._crossed(xt, yt, eps, ne, x_m, y_m)):
             if not self._pass(t_s, x_m, y_m, ne):
-                return self._final(theta_rad)
+                return self._final(t_s, theta_rad, x_m, y_m)
             xt, yt, ks, sgn, eps, u2c, gtx, gty, last, _seq = self._cur
             ex = xt - x_m
             ey = yt - y_m
@@ -276,11 +298,13 @@ class VfoController:
         if not last:
             u2 = u2c * gh / nh  # (34)
         elif self._decel:
-            u2 = min(u2c, sqrt(2.0 * self._a_dec * ne)) * gh / nh
+            u2 = arrival_speed(u2c, self._a_dec, self._lag, ne) * gh / nh
         else:
             if self._rho_n is None:
                 self._rho_n = u2c / nh  # (45): rho_N = U2 / ||h_N(tau_(N-1))||
             u2 = self._rho_n * gh
+        if not self._rev and sgn * u2 < 0.0:
+            u2 = 0.0  # turn on the spot rather than back up inside a forward segment
         # (29)-(31): theta_a' from h' with q*' = g2(theta) u2 and e' = -q*'.
         qdx = c * u2
         qdy = s * u2
@@ -339,16 +363,30 @@ class VfoController:
             return False
         return math.hypot(px + t * dx - xt, py + t * dy - yt) <= eps
 
-    def _final(self, theta_meas: float) -> tuple[float, float]:
-        """Inside eps_N: u2 = 0, u1 = k1 (theta_tN - theta) on the nearest branch."""
+    def _final(self, t_s: float, theta_meas: float, x_m: float, y_m: float) -> tuple[float, float]:
+        """Inside eps_N. Paper (settle_s = 0): u2 = 0, u1 = k1 (theta_tN - theta) on the nearest
+        branch. Otherwise regulate to the pose: u1 as above and u2 proportional to the position
+        error along the heading (gains the lagged plant follows), until settled, and after."""
         st = self.status
         err = self._theta_final - theta_meas
         err -= TWO_PI * round(err / TWO_PI)
-        if abs(err) <= self._yaw_tol:
-            st.complete = True
-        u1, u2 = self._limit(self._k1 * err, 0.0)
         st.theta_a_rad = self._th + err
-        return u1, u2
+        settle = self._settle
+        if settle is None:
+            if abs(err) <= self._yaw_tol:
+                st.complete = True
+            return self._limit(self._k1 * err, 0.0)
+        xt, yt, _ks, _sgn, eps, u2c, *_ = self._cur
+        ex = xt - x_m
+        ey = yt - y_m
+        ne = hypot(ex, ey)
+        st.e_norm_m = ne
+        along = cos(self._th) * ex + sin(self._th) * ey
+        u2 = lag_gain(self._kp, self._lag) * along
+        u2 = max(-u2c, min(u2c, u2))
+        if settle.update(t_s, self._th, x_m, y_m, ne, err, eps, self._yaw_tol):
+            st.complete = True
+        return self._limit(self._k1_final * err, u2)
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
         """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""

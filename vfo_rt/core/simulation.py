@@ -1,7 +1,9 @@
-"""Offline closed loop: the controller and a unicycle integrated exactly over each period.
+"""Offline closed loop: the controller and a plant (vfo_rt.core.plant, the same models the
+simulator `vfo-sim` runs) over each period, optionally seen through the same odometry sensor.
 
 No MAVLink, no clock: the fastest way to try a mission, and the reference the end-to-end runs
-are compared with.
+are compared with. One period is what a lockstep run does: sample the pose, step the
+controller on the sample (if one came through), hold its command over the period.
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ import math
 from dataclasses import dataclass, field
 
 from vfo_rt.core.planner import Plan
-from vfo_rt.core.unicycle import step_exact, wrap_pi
+from vfo_rt.core.plant import IdealPlant, Plant
+from vfo_rt.core.sensor import OdometrySensor
+from vfo_rt.core.unicycle import wrap_pi
 from vfo_rt.core.vfo import ControllerConfig, VfoController
 
 
@@ -41,15 +45,22 @@ def simulate(
     t_max_s: float = 600.0,
     record: bool = False,
     settle_s: float = 0.0,
+    plant: Plant | None = None,
+    sensor: OdometrySensor | None = None,
 ) -> SimResult:
-    """Run the mission from start_pose (theta, x, y) until the final orientation is reached
-    (plus settle_s) or t_max_s. The plant sees each command held for one period."""
+    """Run the mission from start_pose (theta, x, y) until it completes (plus settle_s) or
+    t_max_s. The plant (default: the ideal unicycle at start_pose; a given plant starts where
+    it is) sees each command held for one period; the controller sees the true pose, or the
+    sensor's samples (noise, delay, drops) when one is given."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     ctl = VfoController(plan, config)
     st = ctl.status
     dt = 1.0 / rate_hz
-    th, x, y = start_pose
+    if plant is None:
+        plant = IdealPlant(*start_pose)
+    period_ms = round(1000.0 * dt)
+    u1 = u2 = 0.0
     trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS} if record else {}
     max_u1 = max_u2 = 0.0
     k = 0
@@ -58,7 +69,13 @@ def simulate(
     t = 0.0
     while k <= n_steps:
         t = k * dt
-        u1, u2 = ctl.step(t, wrap_pi(th), x, y)
+        th, x, y = plant.theta, plant.x, plant.y
+        if sensor is None:
+            u1, u2 = ctl.step(t, wrap_pi(th), x, y)
+        else:  # a dropped or delayed sample: the last command is held, as the vehicle does
+            smp = sensor.sample(k * period_ms, th, x, y, plant.u2, plant.u1)
+            if smp is not None:
+                u1, u2 = ctl.step(smp.t_ms * 1e-3, wrap_pi(smp.theta), smp.x, smp.y)
         if record:
             for key, v in zip(
                 TRACE_KEYS,
@@ -75,8 +92,9 @@ def simulate(
             done_at = t
         if done_at is not None and t >= done_at + settle_s:
             break
-        th, x, y = step_exact(th, x, y, u1, u2, dt)
+        plant.step(u1, u2, dt)
         k += 1
+    th, x, y = plant.theta, plant.x, plant.y
     last = plan.waypoints[-1]
     n = plan.n
     tau_n = next((p[2] for p in st.passed if p[0] == n), math.nan)

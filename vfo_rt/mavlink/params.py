@@ -62,8 +62,9 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     ),
     _p("VFO_PROFILE", INT8, 1, 0, 1, "", "Speed profile: 0 paper, 1 deceleration-limited"),
     _p("VFO_ACCEL_DEC", REAL32, 0.5, 0.01, 20.0, "m/s/s", "Deceleration of the practical profile"),
-    _p("VFO_WMAX", REAL32, 0.0, 0.0, 50.0, "rad/s", "Yaw-rate limit, 0 = off"),
-    _p("VFO_VMAX", REAL32, 0.0, 0.0, 20.0, "m/s", "Speed limit, 0 = off"),
+    # 120 deg/s, ArduPilot Rover's ATC_STR_RAT_MAX default: a rate a skid-steer can follow.
+    _p("VFO_WMAX", REAL32, 2.0944, 0.0, 50.0, "rad/s", "Yaw-rate limit, 0 = off"),
+    _p("VFO_VMAX", REAL32, 2.0, 0.0, 20.0, "m/s", "Speed limit, 0 = off"),
     _p(
         "VFO_TRACK_W", REAL32, 0.0, 0.0, 10.0, "m", "Track width for the wheel-speed limit, 0 = off"
     ),
@@ -84,7 +85,18 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
         "m",
         "Farthest a way-point may be from home; missions beyond are refused",
     ),
+    _p("VFO_LAG_TAU", REAL32, 0.05, 0.0, 2.0, "s",
+       "Vehicle response lag: arrival speed profile and final-stage gains allow for it"),
+    _p("VFO_SETTLE_T", REAL32, 0.5, 0.0, 10.0, "s",
+       "Complete once at rest in tolerance this long, then hold the pose; 0 = paper final stage"),
+    _p("VFO_SETTLE_V", REAL32, 0.02, 0.001, 1.0, "m/s", "At rest: mean speed below this"),
+    _p("VFO_SETTLE_W", REAL32, 0.05, 0.001, 1.0, "rad/s", "At rest: mean turn rate below this"),
+    _p("VFO_REVERSE", INT8, 0, 0, 1, "", "1: the law may back up inside a forward segment"),
 )
+
+# The paper's setting (Tables 1-4): its profile and final stage, limits off, reversing allowed.
+PAPER_PARAMS: dict[str, Value] = {"VFO_PROFILE": 0, "VFO_WMAX": 0.0, "VFO_VMAX": 0.0,
+                                  "VFO_REVERSE": 1, "VFO_SETTLE_T": 0.0, "VFO_LAG_TAU": 0.0}
 
 CrossCheck = tuple[tuple[str, ...], Callable[[Mapping[str, Value]], str | None]]
 

@@ -27,7 +27,7 @@ from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.service.driving import Driving, Event, Refused
+from vfo_rt.service.driving import Driving, Event, Phase, Refused
 from vfo_rt.service.streams import Streams
 
 log = logging.getLogger("vfo_rt.service.pilot")
@@ -51,13 +51,14 @@ class Pilot:
     _outbox: list[Outgoing]
     _control_log: IO[str] | None
 
-    def __init__(self, answer_always: bool) -> None:
+    def __init__(self, answer_always: bool, vehicle_clock: bool = False) -> None:
         self.route: Route | None = None
         self.ctl: VfoController | None = None
         self.drive = Driving()
         self.saved_origin: tuple[float, float] | None = None  # the stored mission's
         self.last_u = (0.0, 0.0)  # the latest command (rad/s, m/s)
         self._answer_always = answer_always  # a setpoint for every sample, also disarmed
+        self._vehicle_clock = vehicle_clock  # vehicle timeouts in firmware time
         self._odom_tmo = float(self.params.get("VFO_ODOM_TMO"))
         self._announce: str | None = None  # STATUSTEXT for the first driving tick
         self._mission_dirty = False
@@ -120,7 +121,8 @@ class Pilot:
             self._set_current(self._wp_seq(seg))
         elif action == "complete":
             assert ctl is not None
-            self.last_u = (0.0, 0.0)
+            if ctl.config.settle_s <= 0.0:  # the paper's final stage: stop; else hold on
+                self.last_u = (0.0, 0.0)
             st = ctl.status
             tn = st.passed[-1][2] if st.passed else float("nan")
             self._outbox += statustext(SEV_INFO, f"Mission complete: tau_N {tn:.2f} s")
@@ -167,9 +169,15 @@ class Pilot:
         self._event(Event.FW_RESTARTED)
         self._drop_arm(why)
 
+    def _odom_stale_s(self, odom: Any, wall_s: float) -> float:
+        """How old the latest sample is, for the odometry timeout. On the vehicle clock time
+        is the firmware's and moves only with its samples, so the latest one is never old: a
+        host stall must not stop a lockstep run (a lost firmware shows as its link dropping)."""
+        return 0.0 if self._vehicle_clock else wall_s - odom.wall_s
+
     def _odometry_failsafe(self, wall_s: float) -> None:
         odom = self.fw.odom
-        stale = odom is None or wall_s - odom.wall_s > self._odom_tmo
+        stale = odom is None or self._odom_stale_s(odom, wall_s) > self._odom_tmo
         if stale and odom is not None:
             self._event(Event.ODOM_LOST)
         elif not stale:
@@ -253,7 +261,12 @@ class Pilot:
         age = wall_s - odom.wall_s
         ctl = self.ctl
         d = self.drive
-        if ctl is not None and d.driving and not d.odom_lost and age <= self._odom_tmo:
+        # After "Mission complete" (VFO_SETTLE_T > 0) the final stage goes on holding the pose
+        # closed-loop while armed, instead of an open-loop zero the lagging wheels coast through.
+        holds = ctl is not None and ctl.config.settle_s > 0.0
+        holding = holds and d.armed and d.phase is Phase.DONE
+        fresh = self._odom_stale_s(odom, wall_s) <= self._odom_tmo
+        if ctl is not None and (d.driving or holding) and not d.odom_lost and fresh:
             seq = self.fw.odom_seq
             if seq != self._stepped_seq:
                 self._stepped_seq = seq
@@ -265,7 +278,7 @@ class Pilot:
                 st = ctl.status
                 if len(st.passed) != self._reported_passes or st.complete:
                     self._report_progress()
-                    if d.mission_done:
+                    if d.mission_done and not holds:
                         u1 = u2 = 0.0
                 self.last_u = (u1, u2)
                 if self._control_log is not None:
@@ -318,6 +331,11 @@ class Pilot:
             yaw_tol_rad=float(p("VFO_YAW_TOL")),
             limits=Limits(float(p("VFO_WMAX")), float(p("VFO_VMAX")),
                           float(p("VFO_TRACK_W")), float(p("VFO_WHEEL_MAX"))),
+            lag_tau_s=float(p("VFO_LAG_TAU")),
+            allow_reverse=int(p("VFO_REVERSE")) == 1,
+            settle_s=float(p("VFO_SETTLE_T")),
+            settle_speed_mps=float(p("VFO_SETTLE_V")),
+            settle_rate_radps=float(p("VFO_SETTLE_W")),
         )
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:

@@ -42,7 +42,9 @@ log = logging.getLogger("vfo_rt.service.service")
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
 ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS"})  # change -> re-plan
 CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
-                               "VFO_WMAX", "VFO_VMAX", "VFO_TRACK_W", "VFO_WHEEL_MAX"})
+                               "VFO_WMAX", "VFO_VMAX", "VFO_TRACK_W", "VFO_WHEEL_MAX",
+                               "VFO_LAG_TAU", "VFO_SETTLE_T", "VFO_SETTLE_V", "VFO_SETTLE_W",
+                               "VFO_REVERSE"})
 
 
 @dataclass
@@ -103,7 +105,8 @@ class Service(Pilot):
         self.router = Router(self.sysid, config.compid, self.gcs, config.gcs_allow,
                              {MISSIONS: self._handle_mission, PARAMS: self.param_server.handle,
                               COMMANDS: self.commands.handle}, self.counters, self._outbox)
-        Pilot.__init__(self, answer_always=config.clock == "vehicle")  # lockstep: every answer
+        vehicle_clock = config.clock == "vehicle"  # lockstep: every answer, firmware time
+        Pilot.__init__(self, answer_always=vehicle_clock, vehicle_clock=vehicle_clock)
         self._veh_connected = False
         self._veh_ever_connected = False
         self.loop = Loop(self, config.phase_lock)

@@ -1,0 +1,73 @@
+"""Arriving at the final pose and staying there: the settle test and the lag-aware speed.
+
+Pure maths: no I/O, no clock. The controller's final stage uses both (controller.py).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from math import hypot, sqrt
+
+
+def arrival_speed(u2_mps: float, a_dec_mps2: float, lag_tau_s: float, dist_m: float) -> float:
+    """The highest speed, at most u2_mps, from which a plant that follows the command with a
+    first-order lag of lag_tau_s and then decelerates at a_dec_mps2 stops within dist_m.
+
+    Stopping from v takes about v tau (the lag's dead distance) + v^2 / (2 a), so
+    v = sqrt((a tau)^2 + 2 a d) - a tau; tau = 0 gives the plain sqrt(2 a d)."""
+    if dist_m <= 0.0:
+        return 0.0
+    at = a_dec_mps2 * lag_tau_s
+    v = sqrt(at * at + 2.0 * a_dec_mps2 * dist_m) - at
+    return v if v < u2_mps else u2_mps
+
+
+def lag_gain(gain: float, lag_tau_s: float) -> float:
+    """A proportional gain the lagged plant follows without ringing: the loop k / (s (tau s + 1))
+    is critically damped at k = 1 / (4 tau)."""
+    if lag_tau_s <= 0.0:
+        return gain
+    k = 0.25 / lag_tau_s
+    return k if k < gain else gain
+
+
+class Settle:
+    """Has the vehicle been at rest, in tolerance, for window_s?
+
+    Over the last window_s of pose samples: the mean speed and turn rate (displacement / time)
+    are below the thresholds and the mean position and heading errors within tolerance. Means
+    over a window average the sensor noise out where a one-sample test would not."""
+
+    __slots__ = ("window_s", "speed_max_mps", "rate_max_radps", "_buf")
+
+    def __init__(self, window_s: float, speed_max_mps: float, rate_max_radps: float) -> None:
+        self.window_s = window_s
+        self.speed_max_mps = speed_max_mps
+        self.rate_max_radps = rate_max_radps
+        self._buf: deque[tuple[float, float, float, float, float, float]] = deque()
+
+    def reset(self) -> None:
+        self._buf.clear()
+
+    def update(self, t_s: float, theta_rad: float, x_m: float, y_m: float, e_pos_m: float,
+               e_yaw_rad: float, pos_tol_m: float, yaw_tol_rad: float) -> bool:
+        """One pose sample (theta unwrapped) with its position and heading errors."""
+        buf = self._buf
+        if buf and t_s <= buf[-1][0]:
+            buf.clear()  # time went back (restart): start the window again
+        buf.append((t_s, theta_rad, x_m, y_m, e_pos_m, e_yaw_rad))
+        # Keep the newest sample that is at least window_s old as the window's start.
+        while len(buf) > 1 and t_s - buf[1][0] >= self.window_s:
+            buf.popleft()
+        t0, th0, x0, y0, _, _ = buf[0]
+        span = t_s - t0
+        if span < self.window_s or span <= 0.0:
+            return False
+        if hypot(x_m - x0, y_m - y0) > self.speed_max_mps * span:
+            return False
+        if abs(theta_rad - th0) > self.rate_max_radps * span:
+            return False
+        n = len(buf)
+        e_pos = sum(b[4] for b in buf) / n
+        e_yaw = sum(b[5] for b in buf) / n
+        return e_pos <= pos_tol_m and abs(e_yaw) <= yaw_tol_rad
