@@ -173,6 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall-clock wait for that answer before stepping anyway",
     )
     ck.add_argument(
+        "--hold-idle",
+        action="store_true",
+        help="lockstep: time stands still until armed in GUIDED (repeatable runs)",
+    )
+    ck.add_argument(
         "--physics-step-ms",
         type=int,
         default=2,
@@ -271,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
                 lockstep_timeout_s=a.lockstep_timeout,
                 physics_step_ms=a.physics_step_ms,
                 duration_s=a.duration,
+                hold_idle=a.hold_idle,
             )
             runner = Runner(
                 vehicle,

@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import TextIO
 
-from firmware_sim.telemetry import MODE_NAMES
+from firmware_sim.telemetry import MODE_GUIDED, MODE_NAMES
 from firmware_sim.transport import MavIO
 from firmware_sim.vehicle import Vehicle
 
@@ -39,6 +39,7 @@ class ClockConfig:
     lockstep_timeout_s: float = 0.5
     physics_step_ms: int = 2  # real-time / speedup only
     duration_s: float | None = None  # stop after this much sim time
+    hold_idle: bool = False  # lockstep: time stands still until armed in GUIDED
 
 
 class Runner:
@@ -131,6 +132,14 @@ class Runner:
                 self._pump(stop_on_release=True)
             if self.stopping:
                 return
+            v = self.v
+            if (self.clock.hold_idle and v.estimate is not None
+                    and not (v.armed and v.mode == MODE_GUIDED)):
+                # Nothing moves before it is driven: once a sample is out (arming needs one),
+                # keep the time and the sensor's random draws still, so the run does not
+                # depend on how long the setup took.
+                self.io.wait(_POLL_S)
+                continue
             self._step(self.v.odometry_period_ms)
 
     def _status_line(self) -> None:

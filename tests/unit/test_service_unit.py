@@ -679,3 +679,40 @@ def test_a_global_mission_restores_before_the_firmware_tells_its_origin(tmp_path
     clock_only = Service(ServiceConfig(state_dir=tmp_path), r.veh, [r.gcs])
     assert clock_only.ctl is not None and clock_only.route.n_waypoints == 2
     clock_only.close()
+
+
+def test_after_mission_complete_the_pose_is_held_closed_loop():
+    """Issue 14: with the service's defaults the final stage settles before "Mission
+    complete" and then keeps regulating: a rover pushed off the final pose is brought back."""
+    r = Rig(profile=None)
+    r.tick(5)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    driving(r, 1)
+    r.tick_until(lambda: r.svc.mission_done, max_ticks=3000)
+    assert any(t.startswith("Mission complete") for t in r.texts())
+    p = r.sim.plant
+    th = r.svc.route.plan.theta_rad[-1]
+    p.x -= 0.03 * math.cos(th)  # pushed 3 cm back along its final heading, and turned
+    p.y -= 0.03 * math.sin(th)
+    p.theta += 0.05
+    n = len(r.fw_got)
+    r.tick(150)
+    sp = r.setpoints(n)
+    assert any(abs(m.vx) > 1e-3 for m in sp) and any(abs(m.yaw_rate) > 1e-3 for m in sp)
+    last = r.svc.route.plan.waypoints[-1]
+    assert math.hypot(p.x - last.x_m, p.y - last.y_m) < 0.01
+    assert abs(p.theta - r.svc.route.plan.theta_rad[-1]) < 0.01
+    assert r.svc.mission_done  # still complete: holding is not driving again
+
+
+def test_paper_setting_still_stops_open_loop_after_completion():
+    r = Rig(profile=0)
+    for name, value in (("VFO_SETTLE_T", 0.0), ("VFO_WMAX", 0.0), ("VFO_REVERSE", 1)):
+        assert r.svc.params.set(name, value)[0]
+    r.tick(5)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    driving(r, 1)
+    r.tick_until(lambda: r.svc.mission_done, max_ticks=3000)
+    n = len(r.fw_got)
+    r.tick(20)
+    assert all(m.vx == 0.0 and m.yaw_rate == 0.0 for m in r.setpoints(n))

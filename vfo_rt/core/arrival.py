@@ -24,10 +24,10 @@ def arrival_speed(u2_mps: float, a_dec_mps2: float, lag_tau_s: float, dist_m: fl
 
 def lag_gain(gain: float, lag_tau_s: float) -> float:
     """A proportional gain the lagged plant follows without ringing: the loop k / (s (tau s + 1))
-    is critically damped at k = 1 / (4 tau)."""
+    has damping 0.71 at k = 1 / (2 tau)."""
     if lag_tau_s <= 0.0:
         return gain
-    k = 0.25 / lag_tau_s
+    k = 0.5 / lag_tau_s
     return k if k < gain else gain
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from vfo_rt.core.vfo import ControllerConfig, Limits
 from vfo_rt.mission.route import MAX_DIST_DEFAULT_M
 
 REAL32: int = mav.MAV_PARAM_TYPE_REAL32
@@ -97,6 +98,26 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
 # The paper's setting (Tables 1-4): its profile and final stage, limits off, reversing allowed.
 PAPER_PARAMS: dict[str, Value] = {"VFO_PROFILE": 0, "VFO_WMAX": 0.0, "VFO_VMAX": 0.0,
                                   "VFO_REVERSE": 1, "VFO_SETTLE_T": 0.0, "VFO_LAG_TAU": 0.0}
+
+
+
+def controller_config(v: Mapping[str, Value]) -> ControllerConfig:
+    """The controller's configuration from parameter values (a store's snapshot): the one
+    mapping the service, `vfo-rt simulate` and the reports use."""
+    return ControllerConfig(
+        k1=float(v["VFO_K1"]),
+        profile="paper" if int(v["VFO_PROFILE"]) == 0 else "decel",
+        a_dec_mps2=float(v["VFO_ACCEL_DEC"]),
+        yaw_tol_rad=float(v["VFO_YAW_TOL"]),
+        limits=Limits(float(v["VFO_WMAX"]), float(v["VFO_VMAX"]), float(v["VFO_TRACK_W"]),
+                      float(v["VFO_WHEEL_MAX"])),
+        lag_tau_s=float(v["VFO_LAG_TAU"]),
+        allow_reverse=int(v["VFO_REVERSE"]) == 1,
+        settle_s=float(v["VFO_SETTLE_T"]),
+        settle_speed_mps=float(v["VFO_SETTLE_V"]),
+        settle_rate_radps=float(v["VFO_SETTLE_W"]),
+    )
+
 
 CrossCheck = tuple[tuple[str, ...], Callable[[Mapping[str, Value]], str | None]]
 

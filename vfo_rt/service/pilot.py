@@ -16,14 +16,14 @@ from typing import IO, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
+from vfo_rt.core.vfo import ControllerConfig, VfoController
 from vfo_rt.io.clock import Clock
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
-from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
@@ -312,7 +312,7 @@ class Pilot:
         self._control_log.write(json.dumps({  # type: ignore[union-attr]
             "t": odom.t_s, "theta": odom.theta_rad, "x": odom.x_m, "y": odom.y_m,
             "segment": st.segment, "theta_a": st.theta_a_rad, "e_norm": st.e_norm_m,
-            "u1": st.u1_radps, "u2": st.u2_mps, "limit": st.limit,
+            "u1": st.u1_radps, "u2": st.u2_mps, "limit": st.limit, "complete": st.complete,
         }) + "\n")
 
     # ---- the mission ---------------------------------------------------------------------
@@ -323,20 +323,7 @@ class Pilot:
                              max_dist_m=float(p("VFO_MAX_DIST")))
 
     def _controller_config(self) -> ControllerConfig:
-        p = self.params.get
-        return ControllerConfig(
-            k1=float(p("VFO_K1")),
-            profile="paper" if int(p("VFO_PROFILE")) == 0 else "decel",
-            a_dec_mps2=float(p("VFO_ACCEL_DEC")),
-            yaw_tol_rad=float(p("VFO_YAW_TOL")),
-            limits=Limits(float(p("VFO_WMAX")), float(p("VFO_VMAX")),
-                          float(p("VFO_TRACK_W")), float(p("VFO_WHEEL_MAX"))),
-            lag_tau_s=float(p("VFO_LAG_TAU")),
-            allow_reverse=int(p("VFO_REVERSE")) == 1,
-            settle_s=float(p("VFO_SETTLE_T")),
-            settle_speed_mps=float(p("VFO_SETTLE_V")),
-            settle_rate_radps=float(p("VFO_SETTLE_W")),
-        )
+        return controller_config(self.params.snapshot())
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:
         start = (self.fw.odom.x_m, self.fw.odom.y_m) if self.fw.odom else None
