@@ -42,7 +42,7 @@ def test_arrival_speed_stops_within_the_distance_with_the_lag():
 
 def test_lag_gain_caps_only_for_a_lagging_plant():
     assert lag_gain(10.0, 0.0) == 10.0
-    assert lag_gain(10.0, 0.2) == pytest.approx(2.5)
+    assert lag_gain(10.0, 0.2) == pytest.approx(5.0)
     assert lag_gain(1.0, 0.2) == 1.0
 
 

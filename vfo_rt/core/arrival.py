@@ -23,11 +23,12 @@ def arrival_speed(u2_mps: float, a_dec_mps2: float, lag_tau_s: float, dist_m: fl
 
 
 def lag_gain(gain: float, lag_tau_s: float) -> float:
-    """A proportional gain the lagged plant follows without ringing: the loop k / (s (tau s + 1))
-    has damping 0.71 at k = 1 / (2 tau)."""
+    """A proportional gain for a plant with a first-order lag tau, used on the error predicted
+    tau ahead (e - tau * rate): the loop tau s^2 + (1 + k tau) s + k is critically damped at
+    k = 1 / tau and never rings; beyond, the unmodelled limits (acceleration) would."""
     if lag_tau_s <= 0.0:
         return gain
-    k = 0.5 / lag_tau_s
+    k = 1.0 / lag_tau_s
     return k if k < gain else gain
 
 

@@ -186,6 +186,10 @@ class VfoController:
         self._tha: float | None = None  # continuous theta_a
         self._px = self._py = math.nan  # last position (for the pass-through test)
         self._rho_n: float | None = None  # rho_N of (45), fixed when segment N starts
+        # The lagged response to the commands (first order, VFO_LAG_TAU): the rates the rover
+        # has now, which the final stage allows for. Model-based, so free of sensor noise.
+        self._t_model: float | None = None
+        self._w_est = self._v_est = 0.0
         if self._settle is not None:
             self._settle.reset()
         self._go_to(segment, None)
@@ -255,6 +259,13 @@ class VfoController:
         self._th = th
         if self._seg_start is None:
             self._seg_start = (x_m, y_m)
+        if self._lag > 0.0:
+            tm = self._t_model
+            if tm is not None and t_s > tm:
+                a = -math.expm1((tm - t_s) / self._lag)
+                self._w_est += (st.u1_radps - self._w_est) * a
+                self._v_est += (st.u2_mps - self._v_est) * a
+            self._t_model = t_s
 
         if st.final_stage:
             return self._final(t_s, theta_rad, x_m, y_m)
@@ -382,11 +393,14 @@ class VfoController:
         ne = hypot(ex, ey)
         st.e_norm_m = ne
         along = cos(self._th) * ex + sin(self._th) * ey
-        u2 = lag_gain(self._kp, self._lag) * along
+        # Regulate where the lagging rover will be, not where it is: still moving at v_est and
+        # turning at w_est, it goes on by about tau times those.
+        lag = self._lag
+        u2 = lag_gain(self._kp, lag) * (along - lag * self._v_est)
         u2 = max(-u2c, min(u2c, u2))
         if settle.update(t_s, self._th, x_m, y_m, ne, err, eps, self._yaw_tol):
             st.complete = True
-        return self._limit(self._k1_final * err, u2)
+        return self._limit(self._k1_final * (err - lag * self._w_est), u2)
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
         """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""

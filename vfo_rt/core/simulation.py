@@ -24,7 +24,7 @@ class SimResult:
     passed: list[tuple[int, int, float]]  # (way-point i, seq, time s)
     complete: bool
     mission_time_s: float  # time the last way-point was passed (tau_N); nan if never
-    end_time_s: float  # time the final orientation was reached (or the run stopped)
+    end_time_s: float  # time the mission completed (or the run stopped)
     final_pose: tuple[float, float, float]  # theta (wrapped), x, y
     final_position_error_m: float
     final_orientation_error_rad: float
