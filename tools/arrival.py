@@ -19,6 +19,7 @@ import math
 import random
 import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -198,6 +199,9 @@ def fly(m: Mission, case: PlantCase, workdir: Path, timeout_s: float = 240.0,
             gcs.arm()
             if not gcs.wait_text(r"Mission complete", timeout=timeout_s):
                 run.notes.append("no Mission complete")
+            elif "--duration" in sim_extra:  # end where the simulator stops, not at a wall time
+                _sim.wait(timeout=timeout_s)
+                time.sleep(0.5)  # the service takes the last samples
             else:  # let the vehicle run on for HOLD_AFTER_S of its own time
                 t_done = None
                 while True:
@@ -209,9 +213,6 @@ def fly(m: Mission, case: PlantCase, workdir: Path, timeout_s: float = 240.0,
                     t_done = t if t_done is None else t_done
                     if t >= t_done + HOLD_AFTER_S + 1.0:
                         break
-            if "--duration" in sim_extra:  # end where the simulator stops, not at a wall time
-                _sim.wait(timeout=timeout_s)
-                gcs.idle(0.5)  # the service takes the last samples
         finally:
             gcs.close()
     return evaluate(run, m, case, vals, traj_f, ctl_f)
