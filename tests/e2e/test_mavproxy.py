@@ -13,6 +13,7 @@ from dataclasses import replace
 import pytest
 
 from vfo_rt.core.geo import ned_to_latlon
+from vfo_rt.mavlink.params import PARAM_DEFS
 from vfo_rt.mission.files import builtin_mission, read_mission_file, write_mission_file
 from vfo_rt.testing import Harness, free_port, start_sim
 
@@ -85,7 +86,7 @@ def test_mavproxy_flies_a_mission(tmp_path):
         con = Console(mp)
         con.expect("Detected vehicle 1:1", 30)
         # MAVProxy tries MAVFTP first; the refusal makes it fall back to the parameter protocol
-        con.expect("Received 18 parameters", 30)
+        con.expect(f"Received {len(PARAM_DEFS)} parameters", 30)
         con.send(f"wp load {mission}")
         con.expect("Sent all 6 waypoints", 15)
         con.expect("ACCEPTED", 10)
