@@ -11,6 +11,7 @@ firmware disarmed, rebooted or dropped its link) puts it in HOLD and disarms it.
 from __future__ import annotations
 
 import json
+import math
 import logging
 from typing import IO, Any
 
@@ -171,9 +172,11 @@ class Pilot:
 
     def _odom_stale_s(self, odom: Any, wall_s: float) -> float:
         """How old the latest sample is, for the odometry timeout. On the vehicle clock time
-        is the firmware's and moves only with its samples, so the latest one is never old: a
-        host stall must not stop a lockstep run (a lost firmware shows as its link dropping)."""
-        return 0.0 if self._vehicle_clock else wall_s - odom.wall_s
+        is the firmware's and moves only with its samples, so a host stall (or a simulator
+        holding its time) is no age; a firmware link that dropped is a lost firmware."""
+        if not self._vehicle_clock:
+            return wall_s - odom.wall_s
+        return 0.0 if self.vehicle.connected else math.inf
 
     def _odometry_failsafe(self, wall_s: float) -> None:
         odom = self.fw.odom
