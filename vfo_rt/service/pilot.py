@@ -11,8 +11,8 @@ firmware disarmed, rebooted or dropped its link) puts it in HOLD and disarms it.
 from __future__ import annotations
 
 import json
-import math
 import logging
+import math
 from typing import IO, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
