@@ -17,12 +17,12 @@ import signal
 import sys
 from contextlib import ExitStack
 
-from firmware_sim.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
 from firmware_sim.runner import ClockConfig, Runner
-from firmware_sim.sensor import OdometrySensor, SensorParams
 from firmware_sim.telemetry import MODE_NAMES, Home
 from firmware_sim.transport import MavIO, open_serial, open_tcp_server, open_udp, parse_hostport
 from firmware_sim.vehicle import Vehicle, VehicleConfig
+from vfo_rt.core.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
+from vfo_rt.core.sensor import OdometrySensor, SensorParams
 from vfo_rt.io.links import Link
 
 DEFAULT_TCP = "127.0.0.1:5760"  # where ArduPilot SITL listens
@@ -173,6 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall-clock wait for that answer before stepping anyway",
     )
     ck.add_argument(
+        "--hold-idle",
+        action="store_true",
+        help="lockstep: time stands still until armed in GUIDED (repeatable runs)",
+    )
+    ck.add_argument(
         "--physics-step-ms",
         type=int,
         default=2,
@@ -271,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
                 lockstep_timeout_s=a.lockstep_timeout,
                 physics_step_ms=a.physics_step_ms,
                 duration_s=a.duration,
+                hold_idle=a.hold_idle,
             )
             runner = Runner(
                 vehicle,

@@ -17,22 +17,23 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from typing import IO, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.core.vfo import ControllerConfig, Limits, VfoController
+from vfo_rt.core.vfo import ControllerConfig, VfoController
 from vfo_rt.io.clock import Clock
 from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
-from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.service.driving import Driving, Engagement, Event, Refused
+from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
 from vfo_rt.service.oplog import log_protocol
 from vfo_rt.service.streams import Streams
 
@@ -61,13 +62,14 @@ class Pilot:
     _debug: bool  # -v: protocol detail (vfo_rt.protocol)
     _control_log: IO[str] | None
 
-    def __init__(self, answer_always: bool) -> None:
+    def __init__(self, answer_always: bool, vehicle_clock: bool = False) -> None:
         self.route: Route | None = None
         self.ctl: VfoController | None = None
         self.drive = Driving()
         self.saved_origin: tuple[float, float] | None = None  # the stored mission's
         self.last_u = (0.0, 0.0)  # the latest command (rad/s, m/s)
         self._answer_always = answer_always  # a setpoint for every sample, also disarmed
+        self._vehicle_clock = vehicle_clock  # vehicle timeouts in firmware time
         self._odom_tmo = float(self.params.get("VFO_ODOM_TMO"))
         self._announce: str | None = None  # STATUSTEXT for the first driving tick
         self._mission_dirty = False
@@ -130,7 +132,8 @@ class Pilot:
             self._set_current(self._wp_seq(seg))
         elif action == "complete":
             assert ctl is not None
-            self.last_u = (0.0, 0.0)
+            if ctl.config.settle_s <= 0.0:  # the paper's final stage: stop; else hold on
+                self.last_u = (0.0, 0.0)
             st = ctl.status
             tn = st.passed[-1][2] if st.passed else float("nan")
             self._outbox += statustext(SEV_INFO, f"Mission complete: tau_N {tn:.2f} s")
@@ -196,9 +199,17 @@ class Pilot:
         self._event(Event.FW_RESTARTED)
         self._drop_arm(why)
 
+    def _odom_stale_s(self, odom: Any, wall_s: float) -> float:
+        """How old the latest sample is, for the odometry timeout. On the vehicle clock time
+        is the firmware's and moves only with its samples, so a host stall (or a simulator
+        holding its time) is no age; a firmware link that dropped is a lost firmware."""
+        if not self._vehicle_clock:
+            return wall_s - odom.wall_s
+        return 0.0 if self.vehicle.connected else math.inf
+
     def _odometry_failsafe(self, wall_s: float) -> None:
         odom = self.fw.odom
-        stale = odom is None or wall_s - odom.wall_s > self._odom_tmo
+        stale = odom is None or self._odom_stale_s(odom, wall_s) > self._odom_tmo
         if stale and odom is not None:
             self._event(Event.ODOM_LOST)
         elif not stale:
@@ -282,7 +293,12 @@ class Pilot:
         age = wall_s - odom.wall_s
         ctl = self.ctl
         d = self.drive
-        if ctl is not None and d.driving and not d.odom_lost and age <= self._odom_tmo:
+        # After "Mission complete" (VFO_SETTLE_T > 0) the final stage goes on holding the pose
+        # closed-loop while armed, instead of an open-loop zero the lagging wheels coast through.
+        holds = ctl is not None and ctl.config.settle_s > 0.0
+        holding = holds and d.armed and d.phase is Phase.DONE
+        fresh = self._odom_stale_s(odom, wall_s) <= self._odom_tmo
+        if ctl is not None and (d.driving or holding) and not d.odom_lost and fresh:
             seq = self.fw.odom_seq
             if seq != self._stepped_seq:
                 self._stepped_seq = seq
@@ -294,7 +310,7 @@ class Pilot:
                 st = ctl.status
                 if len(st.passed) != self._reported_passes or st.complete:
                     self._report_progress()
-                    if d.mission_done:
+                    if d.mission_done and not holds:
                         u1 = u2 = 0.0
                 self.last_u = (u1, u2)
                 if self._control_log is not None:
@@ -328,7 +344,7 @@ class Pilot:
         self._control_log.write(json.dumps({  # type: ignore[union-attr]
             "t": odom.t_s, "theta": odom.theta_rad, "x": odom.x_m, "y": odom.y_m,
             "segment": st.segment, "theta_a": st.theta_a_rad, "e_norm": st.e_norm_m,
-            "u1": st.u1_radps, "u2": st.u2_mps, "limit": st.limit,
+            "u1": st.u1_radps, "u2": st.u2_mps, "limit": st.limit, "complete": st.complete,
         }) + "\n")
 
     # ---- the mission ---------------------------------------------------------------------
@@ -339,15 +355,7 @@ class Pilot:
                              max_dist_m=float(p("VFO_MAX_DIST")))
 
     def _controller_config(self) -> ControllerConfig:
-        p = self.params.get
-        return ControllerConfig(
-            k1=float(p("VFO_K1")),
-            profile="paper" if int(p("VFO_PROFILE")) == 0 else "decel",
-            a_dec_mps2=float(p("VFO_ACCEL_DEC")),
-            yaw_tol_rad=float(p("VFO_YAW_TOL")),
-            limits=Limits(float(p("VFO_WMAX")), float(p("VFO_VMAX")),
-                          float(p("VFO_TRACK_W")), float(p("VFO_WHEEL_MAX"))),
-        )
+        return controller_config(self.params.snapshot())
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:
         start = (self.fw.odom.x_m, self.fw.odom.y_m) if self.fw.odom else None
