@@ -25,7 +25,7 @@ from vfo_rt.cli.demo_report import PAPER, report, write_plots
 from vfo_rt.core.planner import Plan
 from vfo_rt.io.affinity import lockstep_cpu
 from vfo_rt.mavlink import modes
-from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mavlink.params import PAPER_PARAMS, PARAM_DEFS, ParamStore
 from vfo_rt.mission.files import read_mission_file, resolve_mission
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import RouteError, RouteSettings, build_route
@@ -252,12 +252,17 @@ def drive(gcs: GroundStation, m: Mission, cfg: DemoConfig, log: RunLog,
         raise DemoError("no HEARTBEAT from the service within 20 s; see service.log")
     say("service is up")
     profile = cfg.profile or ("paper" if m.key in PAPER else "decel")
+    # The paper's runs need the paper's setting (its profile and final stage, limits off); the
+    # service's defaults are the practical ones.
+    setting = dict(PAPER_PARAMS) if profile == "paper" else {"VFO_PROFILE": 1}
+    types = {d.name: d.mav_type for d in PARAM_DEFS}
     try:
-        gcs.ensure_param("VFO_PROFILE", 0.0 if profile == "paper" else 1.0,
-                         mav.MAV_PARAM_TYPE_INT8)
+        for name, value in setting.items():
+            gcs.ensure_param(name, float(value), types[name])
     except GcsError as exc:
         raise DemoError(str(exc)) from None
-    say(f"VFO_PROFILE = {profile}")
+    say(f"VFO_PROFILE = {profile}" + (" (the paper's setting: limits off, open-loop final stage)"
+                                       if profile == "paper" else ""))
 
     from vfo_rt.cli.mission_client import MissionTransferError
 
