@@ -4,21 +4,22 @@ time) is marked `e2e` here, so no file has to say so itself."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 E2E_DIR = Path(__file__).resolve().parent / "e2e"
-# Tests kept in a unit file (whose contents others are editing) that start a child process
-# all the same; marked e2e by name until they move. "file::test" as pytest names them.
-E2E_IN_UNIT = {
-    "test_native.py::test_pure_python_env_switches_the_compiled_controller_off",
-}
+REQUIRE_SITL = "VFO_RT_REQUIRE_ARDUPILOT"  # CI sets it where ../shared/ardupilot is there
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        path = Path(str(item.path)).resolve()
-        name = f"{path.name}::{item.originalname if hasattr(item, 'originalname') else item.name}"
-        if path.is_relative_to(E2E_DIR) or name in E2E_IN_UNIT:
+        if Path(str(item.path)).resolve().is_relative_to(E2E_DIR):
             item.add_marker(pytest.mark.e2e)
+    if os.environ.get(REQUIRE_SITL, "").strip() not in ("", "0"):
+        # A skipped real-autopilot test is not a pass: where the SITL must run, say why it can't.
+        from vfo_rt.testing import ardupilot
+
+        if (why := ardupilot.skip_reason()) is not None:
+            raise pytest.UsageError(f"{REQUIRE_SITL} is set, but {why}")

@@ -13,8 +13,6 @@ import hashlib
 import importlib.machinery
 import math
 import os
-import subprocess
-import sys
 import warnings
 from types import SimpleNamespace
 
@@ -218,13 +216,3 @@ def test_choose_without_a_build(monkeypatch, tmp_path):
     mod, impl, why = native.choose(python)
     assert impl == native.IMPL_PYTHON and "not compiled" in why
     assert mod is python
-
-
-def test_pure_python_env_switches_the_compiled_controller_off():
-    env = dict(os.environ, VFO_RT_PURE_PYTHON="1")
-    out = subprocess.run(
-        [sys.executable, "-c",
-         "import vfo_rt.core.vfo as c; print(c.IMPLEMENTATION, c.VfoController.__module__)"],
-        env=env, capture_output=True, text=True, timeout=60, check=True,
-    ).stdout.split()
-    assert out == ["python", "vfo_rt.core.controller"]
