@@ -10,6 +10,9 @@ on the nearest branch, so the vehicle never makes a full turn in place at the en
 
 Import the controller from `vfo_rt.core.vfo`: it picks the mypyc-compiled copy of this file
 when that is current, else this one.
+
+Why one file of ~440 lines: setup.py compiles exactly this module with mypyc, and the step's
+whole hot path (law, switching, final stage, limits) must stay inside it to run compiled.
 """
 
 from __future__ import annotations

@@ -11,6 +11,8 @@ link) puts it in HOLD and disarms it. A pilot or failsafe taking it out of GUIDE
 mission (OVERRIDDEN, HOLD shown); AUTO asks for GUIDED again and resumes.
 
 `Pilot` is the service's base class: it uses the parts `Service` wires (declared below).
+Why ~450 lines: the commands, the control job and the table's actions all change the one
+route/controller pair; splitting them would pass that pair around by hand.
 """
 
 from __future__ import annotations
