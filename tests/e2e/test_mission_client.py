@@ -369,6 +369,23 @@ def test_long_reasons_are_reassembled_from_chunks(
     assert f'the vehicle says: "{reason}"' in str(info.value)
 
 
+def test_an_unrelated_info_text_is_not_taken_for_the_reason(
+    gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
+) -> None:
+    """vfo-rt says its stream rate as INFO now and then; a refusal comes as a warning. Seen in
+    CI: the rate line, arriving first, was shown as the reason of a refused upload."""
+    from vfo_rt.mavlink.types import statustext
+
+    reason = "Mission rejected: item 2: coincides with the previous way-point"
+    vehicle = vehicle_factory(nack=mav.MAV_MISSION_INVALID)
+    vehicle.chunks = [o.msg for o in (*statustext(mav.MAV_SEVERITY_INFO, "Pose 50 Hz via ODOMETRY"),
+                                      *statustext(mav.MAV_SEVERITY_WARNING, reason))]
+    assert wait_heartbeat(gcs, 1, 3.0) is not None
+    with pytest.raises(MissionTransferError) as info:
+        upload(gcs, _mission(3))
+    assert f'the vehicle says: "{reason}"' in str(info.value)
+
+
 def test_accepted_upload_returns_what_the_vehicle_said(
     gcs: Any, vehicle_factory: Callable[..., FakeVehicle]
 ) -> None:

@@ -110,6 +110,7 @@ class _Link:
         self.timeout_s = timeout_s
         self.retries = retries
         self.texts: list[str] = []  # the target's STATUSTEXTs during this transfer
+        self.warnings: list[str] = []  # those of them at WARNING severity or worse
         self._chunks: dict[int, dict[int, str]] = {}  # long STATUSTEXTs being reassembled
         self.drain()
 
@@ -169,6 +170,8 @@ class _Link:
         text = text.strip()
         if text and len(self.texts) < 32:
             self.texts.append(text)
+            if int(getattr(msg, "severity", mav.MAV_SEVERITY_INFO)) <= mav.MAV_SEVERITY_WARNING:
+                self.warnings.append(text)
 
     def _await_text(self, wait_s: float) -> None:
         deadline = time.monotonic() + wait_s
@@ -176,8 +179,15 @@ class _Link:
             pass
 
     def reason(self) -> str:
-        """The first STATUSTEXT that is complete within REASON_WAIT_S (or one already seen)."""
-        self._await_text(REASON_WAIT_S)
+        """Why the target refused: the first warning-or-worse STATUSTEXT complete within
+        REASON_WAIT_S (or seen already), else its first text. A refusal is said as a warning
+        or an error; an unrelated INFO text (a stream rate, a way-point reached) that happens
+        to arrive meanwhile is no reason."""
+        deadline = time.monotonic() + REASON_WAIT_S
+        while not self.warnings and self.recv(["STATUSTEXT"], deadline) is not None:
+            pass
+        if self.warnings:
+            return self.warnings[0]
         return self.texts[0] if self.texts else ""
 
     def texts_so_far(self, wait_s: float = 0.0) -> list[str]:
