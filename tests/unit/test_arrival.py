@@ -7,7 +7,16 @@ import math
 
 import pytest
 
-from vfo_rt.core.arrival import Settle, arrival_speed, lag_gain
+from vfo_rt.core.arrival import (
+    LAG_GAIN_RAISE,
+    LAG_POLE_FACTOR,
+    LOOKAHEAD_MAX_FRACTION,
+    Settle,
+    arrival_speed,
+    lag_gain,
+    lag_pd_gains,
+    lookahead_m,
+)
 from vfo_rt.core.planner import Waypoint, plan
 from vfo_rt.core.plant import DiffDriveParams, DiffDrivePlant
 from vfo_rt.core.sensor import OdometrySensor, SensorParams
@@ -44,6 +53,44 @@ def test_lag_gain_caps_only_for_a_lagging_plant():
     assert lag_gain(10.0, 0.0) == 10.0
     assert lag_gain(10.0, 0.2) == pytest.approx(5.0)
     assert lag_gain(1.0, 0.2) == 1.0
+
+
+def test_lag_pd_gains_place_a_double_pole_capped_by_the_gain():
+    assert lag_pd_gains(10.0, 0.0) == (10.0, 0.0)  # no lag: the plain gain
+    assert lag_pd_gains(10.0, 0.2, 1.0) == pytest.approx((lag_gain(10.0, 0.2), 0.2))
+    for gain, tau in ((10.0, 0.05), (10.0, 0.2), (100.0, 0.2), (5.0, 0.2), (10.0, 0.5)):
+        k, c = lag_pd_gains(gain, tau)
+        assert k == pytest.approx(min(LAG_GAIN_RAISE * gain, LAG_POLE_FACTOR**2 / tau))
+        b = 1.0 + k * c  # tau s^2 + b s + k
+        assert b * b - 4.0 * tau * k == pytest.approx(0.0, abs=1e-9)  # double root
+    k, c = lag_pd_gains(100.0, 0.2)  # the cap does not bind: the pole is at -factor / tau
+    assert -(1.0 + k * c) / 0.4 == pytest.approx(-LAG_POLE_FACTOR / 0.2)
+    assert lag_pd_gains(10.0, 0.2, 0.1)[1] == 0.0  # never a negative c
+
+
+def test_lookahead_is_v_tau_within_a_fraction_of_the_distance():
+    assert lookahead_m(0.4, 0.2, 1.0) == pytest.approx(0.08)
+    assert lookahead_m(-0.4, 0.2, 1.0) == pytest.approx(-0.08)
+    assert lookahead_m(0.4, 0.2, 0.1) == pytest.approx(LOOKAHEAD_MAX_FRACTION * 0.1)
+    assert lookahead_m(-0.4, 0.2, 0.1) == pytest.approx(-LOOKAHEAD_MAX_FRACTION * 0.1)
+    assert lookahead_m(0.4, 0.0, 1.0) == 0.0
+
+
+def _settle_time_s(factor: float, tau: float = 0.2, e0: float = 0.3, w0: float = 0.0) -> float:
+    """The lagged yaw loop, from rest (w0) with error e0: time to stay within 5 mrad."""
+    k, c = lag_pd_gains(10.0, tau, factor)
+    e, w, dt, last_out = e0, w0, 1e-3, 0.0
+    for n in range(5000):
+        u = k * (e - c * w)
+        w += (u - w) * dt / tau
+        e -= w * dt
+        if abs(e) > 0.005:
+            last_out = (n + 1) * dt
+    return last_out
+
+
+def test_the_placed_pole_settles_a_lagging_turn_faster_than_one_over_tau():
+    assert _settle_time_s(LAG_POLE_FACTOR) < 0.7 * _settle_time_s(1.0)
 
 
 def test_settle_needs_rest_in_tolerance_for_the_window():
@@ -96,6 +143,23 @@ def test_sluggish_rover_arrives_settles_and_stays(sgn):
         s = sgn[int(seg[i]) - 1]
         if seg[i] < 3 or e[i] > 0.05:
             assert s * u2[i] >= 0.0
+
+
+def test_sluggish_rover_is_within_ten_percent_of_the_ideal_time():
+    """The lookahead in tracking and the placed poles of the final stage: issue 14's 10 %
+    (on this forward mission; with its middle segment reversed it is 12 %)."""
+    p = _plan(0.05)
+    ideal = simulate(p, _practical(VFO_LAG_TAU=0.0), (0.0, 0.0, 0.0), rate_hz=50.0,
+                     t_max_s=120.0)
+    wheels = {"VFO_TRACK_W": 0.3, "VFO_WHEEL_MAX": 1.0}
+    slow = simulate(p, _practical(VFO_LAG_TAU=0.2, **wheels), (0.0, 0.0, 0.0), rate_hz=50.0,
+                    t_max_s=120.0, plant=DiffDrivePlant(SLUGGISH))
+    assert ideal.complete and slow.complete
+    assert slow.end_time_s <= 1.10 * ideal.end_time_s, (slow.end_time_s, ideal.end_time_s)
+    # Without the lag allowed for, the same rover is slower: the bound above is not a given.
+    blind = simulate(p, _practical(VFO_LAG_TAU=0.0, **wheels), (0.0, 0.0, 0.0), rate_hz=50.0,
+                     t_max_s=120.0, plant=DiffDrivePlant(SLUGGISH))
+    assert not blind.complete or blind.end_time_s > slow.end_time_s
 
 
 def test_without_the_settle_test_the_sluggish_rover_coasts_off():

@@ -32,6 +32,41 @@ def lag_gain(gain: float, lag_tau_s: float) -> float:
     return k if k < gain else gain
 
 
+# The final stage's loops put their double pole this many times further left than 1/tau,
+# with the gain raised to at most LAG_GAIN_RAISE times the user's (a higher gain rings at the
+# control rate on a rover that lags less). Measured on the sluggish plant (tau 0.2 s): this
+# cuts the settle after a spinning arrival by ~0.5 s against factor 1 (k = 1/tau).
+LAG_POLE_FACTOR = 2.0
+LAG_GAIN_RAISE = 2.0
+# During tracking the law sees the position predicted one lag ahead, but never moved by more
+# than this fraction of the distance to the target: near a way-point a full prediction would
+# steer a point ahead of the rover into the disc while the rover itself misses it.
+LOOKAHEAD_MAX_FRACTION = 0.5
+
+
+def lag_pd_gains(gain: float, lag_tau_s: float, factor: float = LAG_POLE_FACTOR
+                 ) -> tuple[float, float]:
+    """(k, c) for u = k (e - c rate) on a plant with a first-order lag tau: k = factor^2 / tau
+    but at most LAG_GAIN_RAISE * gain, and c so that the loop tau s^2 + (1 + k c) s + k has a
+    double pole (critically damped, no ringing), at -factor / tau when the cap does not bind.
+    tau = 0 gives (gain, 0)."""
+    if lag_tau_s <= 0.0:
+        return gain, 0.0
+    k = factor * factor / lag_tau_s
+    if k > LAG_GAIN_RAISE * gain:
+        k = LAG_GAIN_RAISE * gain
+    c = (2.0 * sqrt(lag_tau_s * k) - 1.0) / k
+    return k, (c if c > 0.0 else 0.0)  # c < 0 would be no damping term at all
+
+
+def lookahead_m(v_mps: float, lag_tau_s: float, dist_m: float) -> float:
+    """How far ahead along the heading to predict the position: v tau, within
+    +- LOOKAHEAD_MAX_FRACTION * dist_m (see above)."""
+    d = v_mps * lag_tau_s
+    lim = LOOKAHEAD_MAX_FRACTION * dist_m
+    return lim if d > lim else (-lim if d < -lim else d)
+
+
 class Settle:
     """Has the vehicle been at rest, in tolerance, for window_s?
 

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass
 from math import atan2, cos, hypot, isfinite, sin, sqrt
 
-from vfo_rt.core.arrival import Settle, arrival_speed, lag_gain
+from vfo_rt.core.arrival import Settle, arrival_speed, lag_pd_gains, lookahead_m
 from vfo_rt.core.planner import Plan, VfoInputError, check_gains
 
 PI = math.pi
@@ -154,7 +154,7 @@ class VfoController:
         self._rev = cfg.allow_reverse
         self._settle = (Settle(cfg.settle_s, cfg.settle_speed_mps, cfg.settle_rate_radps)
                         if cfg.settle_s > 0.0 else None)
-        self._k1_final = lag_gain(cfg.k1, cfg.lag_tau_s)
+        self._k1_final, self._c_final = lag_pd_gains(cfg.k1, cfg.lag_tau_s)
         lim = cfg.limits
         # The limits as plain floats for the per-step check (0 = off).
         self._wmax = lim.omega_max_radps
@@ -292,6 +292,19 @@ class VfoController:
             ne = hypot(ex, ey)
         self._px = x_m
         self._py = y_m
+        ne_meas = ne
+        thl = th
+        lag = self._lag
+        if lag > 0.0:
+            # The law on the pose the lagging rover will have in tau (the switching above
+            # stays on the measured one): it turns and slows in time for the corners.
+            off = lookahead_m(self._v_est, lag, ne)
+            thl = th + lag * self._w_est
+            exl = ex - off * cos(th)
+            eyl = ey - off * sin(th)
+            nel = hypot(exl, eyl)
+            if nel > 0.0:
+                ex, ey, ne = exl, eyl, nel
 
         kp = self._kp
         k = ks * ne  # eta sgn ||e||
@@ -306,8 +319,8 @@ class VfoController:
         tha = a + TWO_PI * round((tha - a) / TWO_PI)
         self._tha = tha
 
-        c = cos(th)
-        s = sin(th)
+        c = cos(thl)
+        s = sin(thl)
         gh = c * h2 + s * h3  # g2(theta)^T h = ||h|| cos(alpha)
         if not last:
             u2 = u2c * gh / nh  # (34)
@@ -326,10 +339,10 @@ class VfoController:
         h2d = vd * gtx - kp * qdx
         h3d = vd * gty - kp * qdy
         thad = (h3d * h2 - h2d * h3) / nh2
-        u1 = self._k1 * (tha - th) + thad  # (28)
+        u1 = self._k1 * (tha - thl) + thad  # (28)
 
         st.theta_a_rad = tha
-        st.e_norm_m = ne
+        st.e_norm_m = ne_meas
         st._c = c
         st._s = s
         st._h2 = h2
@@ -398,12 +411,12 @@ class VfoController:
         along = cos(self._th) * ex + sin(self._th) * ey
         # Regulate where the lagging rover will be, not where it is: still moving at v_est and
         # turning at w_est, it goes on by about tau times those.
-        lag = self._lag
-        u2 = lag_gain(self._kp, lag) * (along - lag * self._v_est)
+        kv, cv = lag_pd_gains(self._kp, self._lag)
+        u2 = kv * (along - cv * self._v_est)
         u2 = max(-u2c, min(u2c, u2))
         if settle.update(t_s, self._th, x_m, y_m, ne, err, eps, self._yaw_tol):
             st.complete = True
-        return self._limit(self._k1_final * (err - lag * self._w_est), u2)
+        return self._limit(self._k1_final * (err - self._c_final * self._w_est), u2)
 
     def _limit(self, u1: float, u2: float) -> tuple[float, float]:
         """Scale (u1, u2) by one common factor so every limit holds and the curvature is kept."""

@@ -87,7 +87,8 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
         "Farthest a way-point may be from home; missions beyond are refused",
     ),
     _p("VFO_LAG_TAU", REAL32, 0.05, 0.0, 2.0, "s",
-       "Vehicle response lag: arrival speed profile and final-stage gains allow for it"),
+       "Vehicle response lag: the law steers the pose predicted this far ahead; arrival "
+       "speed and final-stage gains allow for it"),
     _p("VFO_SETTLE_T", REAL32, 0.5, 0.0, 10.0, "s",
        "Complete once at rest in tolerance this long, then hold the pose; 0 = paper final stage"),
     _p("VFO_SETTLE_V", REAL32, 0.02, 0.001, 1.0, "m/s", "At rest: mean speed below this"),
