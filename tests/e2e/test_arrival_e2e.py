@@ -33,8 +33,7 @@ def test_arrives_and_stays_arrived(tmp_path, ideal_times, plant, mission):
     assert r.wp_ok, r  # every way-point within eps of the true path
     assert r.max_u1 <= service_params(case)["VFO_WMAX"] + 1e-6, r
     assert abs(r.predicted_s / r.time_s - 1.0) <= 0.02, r  # vfo-rt simulate's prediction
-    limit = 1.10 if plant != "sluggish" else 1.15
-    assert r.time_s <= limit * ideal_times[mission], (r.time_s, ideal_times[mission])
+    assert r.time_s <= 1.10 * ideal_times[mission], (r.time_s, ideal_times[mission])
 
 
 def test_two_lockstep_runs_give_identical_control_logs(tmp_path):
