@@ -247,7 +247,7 @@ def test_long_rejection_text_is_chunked():
     def validate(its):
         raise MissionRejected(mav.MAV_MISSION_INVALID, "x" * 120, 7)
 
-    h.server._validate = validate
+    h.server._plans[mav.MAV_MISSION_TYPE_MISSION].validate = validate
     out = upload(h, items(2))
     chunks = [o.msg for o in out if o.msg.get_type() == "STATUSTEXT"]
     assert len(chunks) == 3 and all(len(c.text) <= 50 for c in chunks)
@@ -273,7 +273,7 @@ def test_clear_refused_by_service():
     def refuse():
         raise MissionRejected(mav.MAV_MISSION_DENIED, "mission running")
 
-    h.server._on_clear = refuse
+    h.server._plans[mav.MAV_MISSION_TYPE_MISSION].on_clear = refuse
     out = h.send(mav.MAVLink_mission_clear_all_message(*VEH))
     assert acks(out) == [mav.MAV_MISSION_DENIED] and "mission running" in texts(out)
     assert len(h.server.mission) == 3

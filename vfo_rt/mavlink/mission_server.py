@@ -11,9 +11,13 @@ upload retries; both return `Outgoing` messages and never block. Facts from the 
 - Download is client driven and stateless here: MAVProxy requests several items at once and
   never sends the final MISSION_ACK, so nothing may wait for that ACK.
 
-Row 0 of the mission is home, as on ArduPilot. Only MAV_MISSION_TYPE_MISSION is stored. FENCE
-and RALLY are answered as ArduPilot answers for an empty plan: download gives count 0, clearing
-and uploading count 0 are accepted, any other upload is refused with MAV_MISSION_UNSUPPORTED.
+Row 0 of the mission is home, as on ArduPilot. MAV_MISSION_TYPE_MISSION is stored, and any
+plan type the owner registers (`register_plan`: the service registers FENCE, whose items have
+no home row) with its own validate/replace/clear callbacks, through the same upload state
+machine (one upload at a time, whatever its type). A type not registered (RALLY; FENCE when
+not registered) is answered as ArduPilot answers for an empty plan: download gives count 0,
+clearing and uploading count 0 are accepted, any other upload is refused with
+MAV_MISSION_UNSUPPORTED.
 Legacy MISSION_REQUEST is answered with a float MISSION_ITEM, as ArduPilot does (the current
 spec would answer with MISSION_ITEM_INT, which old clients asking MISSION_REQUEST don't expect).
 """
@@ -39,6 +43,7 @@ DEFAULT_MAX_ITEMS = 10000
 NO_MISSION_TOTAL = 0xFFFF  # MISSION_CURRENT.total: UINT16_MAX = no mission on the vehicle
 
 _MISSION = mav.MAV_MISSION_TYPE_MISSION
+_ALL = mav.MAV_MISSION_TYPE_ALL
 _EMPTY_PLANS = frozenset({mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_RALLY})
 
 
@@ -56,9 +61,24 @@ class MissionRejected(Exception):
 
 
 @dataclass
+class _Plan:
+    """One stored plan type: its items and the owner's callbacks (see MissionServer)."""
+
+    name: str  # "Mission", "Fence": the operator's word for it
+    validate: Callable[[list[MissionItem]], object]
+    on_replace: Callable[[list[MissionItem], object], int | None]
+    on_clear: Callable[[], None] | None = None
+    items: list[MissionItem] = field(default_factory=list)
+
+    def rejected(self, detail: str) -> str:
+        return rejection_text(detail) if self.name == "Mission" else f"{self.name} rejected: {detail}"
+
+
+@dataclass
 class _Upload:
     peer: Peer
     count: int
+    mtype: int
     next_resend_s: float
     last_progress_s: float
     items: list[MissionItem] = field(default_factory=list)
@@ -74,6 +94,7 @@ class _Finished:
     peer: Peer
     count: int
     result: int
+    mtype: int
 
 
 class MissionServer:
@@ -97,14 +118,12 @@ class MissionServer:
         to refuse."""
         self.sysid = sysid
         self.compid = compid
-        self._validate = validate
-        self._on_replace = on_replace
-        self._on_clear = on_clear
+        self._plans: dict[int, _Plan] = {
+            _MISSION: _Plan("Mission", validate, on_replace, on_clear)}
         self._on_set_current = on_set_current
         self.max_items = max_items
         self.item_timeout_s = item_timeout_s
         self.max_retries = max_retries
-        self._mission: list[MissionItem] = []
         self._current = 0
         self.validator_errors = 0  # validator bugs caught (each a refusal): must stay 0
         self._upload: _Upload | None = None
@@ -121,11 +140,34 @@ class MissionServer:
             "MISSION_SET_CURRENT": self._on_set_current_msg,
         }
 
+    def register_plan(
+        self,
+        mtype: int,
+        name: str,
+        validate: Callable[[list[MissionItem]], object],
+        on_replace: Callable[[list[MissionItem], object], None],
+        on_clear: Callable[[], None] | None = None,
+    ) -> None:
+        """Store plans of `mtype` (e.g. MAV_MISSION_TYPE_FENCE), with callbacks as the
+        mission's: an upload replaces the stored plan only once complete and validated."""
+        if mtype in (_MISSION, _ALL):
+            raise ValueError(f"plan type {mtype} can't be registered")
+        self._plans[mtype] = _Plan(name, validate, on_replace, on_clear)
+
     # ---- state -------------------------------------------------------------------------
+
+    @property
+    def _mission(self) -> list[MissionItem]:
+        return self._plans[_MISSION].items
 
     @property
     def mission(self) -> list[MissionItem]:
         return list(self._mission)
+
+    def plan(self, mtype: int) -> list[MissionItem]:
+        """The stored items of a plan type ([] for one not registered)."""
+        p = self._plans.get(mtype)
+        return list(p.items) if p is not None else []
 
     @property
     def current_seq(self) -> int:
@@ -135,10 +177,12 @@ class MissionServer:
     def upload_peer(self) -> Peer | None:
         return self._upload.peer if self._upload else None
 
-    def restore(self, items: Sequence[MissionItem], current_seq: int = 0) -> None:
-        """Install a mission without protocol or callbacks (e.g. the persisted one at start)."""
-        self._mission = [it.with_seq(i) for i, it in enumerate(items)]
-        self._current = current_seq if 0 <= current_seq < len(self._mission) else 0
+    def restore(self, items: Sequence[MissionItem], current_seq: int = 0,
+                mtype: int = _MISSION) -> None:
+        """Install a plan without protocol or callbacks (e.g. the persisted one at start)."""
+        self._plans[mtype].items = [it.with_seq(i) for i, it in enumerate(items)]
+        if mtype == _MISSION:
+            self._current = current_seq if 0 <= current_seq < len(self._mission) else 0
 
     # ---- entry points ------------------------------------------------------------------
 
@@ -159,10 +203,10 @@ class MissionServer:
             self._upload = None
             seq = len(up.items)
             return [
-                self._ack(up.peer, mav.MAV_MISSION_OPERATION_CANCELLED),
+                self._ack(up.peer, mav.MAV_MISSION_OPERATION_CANCELLED, up.mtype),
                 *statustext(
                     mav.MAV_SEVERITY_ERROR,
-                    f"Mission upload timed out at item {seq} of {up.count}",
+                    f"{self._plans[up.mtype].name} upload timed out at item {seq} of {up.count}",
                     up.peer,
                 ),
             ]
@@ -201,23 +245,24 @@ class MissionServer:
         peer = source_of(msg)
         mtype = _mission_type(msg)
         count = int(msg.count)
-        if mtype in _EMPTY_PLANS:
-            if count == 0:
+        plan = self._plans.get(mtype)
+        if plan is None:
+            if mtype in _EMPTY_PLANS and count == 0:
                 return [self._ack(peer, mav.MAV_MISSION_ACCEPTED, mtype)]
             return self._refuse(peer, mav.MAV_MISSION_UNSUPPORTED, _plan_unsupported(mtype), mtype)
-        if mtype != _MISSION:
-            return self._refuse(peer, mav.MAV_MISSION_UNSUPPORTED, _plan_unsupported(mtype), mtype)
         if self._upload is not None and self._upload.peer != peer:
-            return self._refuse(peer, mav.MAV_MISSION_DENIED, "Mission upload refused: busy")
+            return self._refuse(
+                peer, mav.MAV_MISSION_DENIED, f"{plan.name} upload refused: busy", mtype)
         # From the uploading peer, a new MISSION_COUNT restarts: clients do that on retry.
         self._upload = None
         if count == 0:
             return self._clear(peer, mtype)
         if count > self.max_items:
             return self._refuse(
-                peer, mav.MAV_MISSION_NO_SPACE, f"Mission too long: {count} > {self.max_items}"
-            )
-        up = _Upload(peer=peer, count=count, next_resend_s=now_s, last_progress_s=now_s)
+                peer, mav.MAV_MISSION_NO_SPACE,
+                f"{plan.name} too long: {count} > {self.max_items}", mtype)
+        up = _Upload(peer=peer, count=count, mtype=mtype, next_resend_s=now_s,
+                     last_progress_s=now_s)
         self._upload = up
         return [self._request_next(up, now_s)]
 
@@ -225,16 +270,19 @@ class MissionServer:
         if not is_for_us(msg, self.sysid, self.compid, allow_broadcast=False):
             return []
         peer = source_of(msg)
-        if _mission_type(msg) != _MISSION:
+        mtype = _mission_type(msg)
+        up = self._upload
+        if mtype not in self._plans or (up is not None and up.peer == peer and mtype != up.mtype):
             # Not part of any transfer we run; an active upload's timer re-asks the right item.
             return []
         seq = int(msg.seq)
-        up = self._upload
         if up is None or up.peer != peer:
             done = self._finished
-            if up is None and done and done.peer == peer and seq == done.count - 1:
-                return [self._ack(peer, done.result)]
-            return self._refuse(peer, mav.MAV_MISSION_ERROR, f"Mission item {seq}: no upload")
+            if (up is None and done and done.peer == peer and done.mtype == mtype
+                    and seq == done.count - 1):
+                return [self._ack(peer, done.result, mtype)]
+            return self._refuse(peer, mav.MAV_MISSION_ERROR,
+                                f"{self._plans[mtype].name} item {seq}: no upload", mtype)
         expected = len(up.items)
         if seq == expected - 1:
             return []  # duplicate of the item we have (we repeated a request); next is asked
@@ -252,38 +300,40 @@ class MissionServer:
     def _finish(self, up: _Upload) -> list[Outgoing]:
         self._upload = None
         items = up.items
+        store = self._plans[up.mtype]
+        mtype = up.mtype
         try:
-            plan = self._validate(list(items))
+            plan = store.validate(list(items))
         except MissionRejected as rej:
             result = rej.result if rej.result != mav.MAV_MISSION_ACCEPTED else mav.MAV_MISSION_ERROR
-            self._finished = _Finished(up.peer, up.count, result)
-            return self._refuse(up.peer, result, rejection_text(rej.describe()))
+            self._finished = _Finished(up.peer, up.count, result, mtype)
+            return self._refuse(up.peer, result, store.rejected(rej.describe()), mtype)
         except Exception as exc:
-            # A validator bug must not take the link down; the old mission stays active.
-            log.exception("mission validator failed")
+            # A validator bug must not take the link down; the old plan stays active.
+            log.exception("%s validator failed", store.name.lower())
             self.validator_errors += 1
-            self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ERROR)
-            return self._refuse(
-                up.peer, mav.MAV_MISSION_ERROR, rejection_text(f"internal {type(exc).__name__}")
-            )
+            self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ERROR, mtype)
+            return self._refuse(up.peer, mav.MAV_MISSION_ERROR,
+                                store.rejected(f"internal {type(exc).__name__}"), mtype)
         # Callback first: if the service fails to swap, our copy must keep matching its one.
-        current = self._on_replace(list(items), plan)
-        self._mission = list(items)
-        if isinstance(current, int) and 0 <= current < len(items):
-            self._current = current  # the service continues toward this item
-        else:
-            self._current = 1 if len(items) > 1 else 0
-        self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ACCEPTED)
-        return [self._ack(up.peer, mav.MAV_MISSION_ACCEPTED)]
+        current = store.on_replace(list(items), plan)
+        store.items = list(items)
+        if mtype == _MISSION:
+            if isinstance(current, int) and 0 <= current < len(items):
+                self._current = current  # the service continues toward this item
+            else:
+                self._current = 1 if len(items) > 1 else 0
+        self._finished = _Finished(up.peer, up.count, mav.MAV_MISSION_ACCEPTED, mtype)
+        return [self._ack(up.peer, mav.MAV_MISSION_ACCEPTED, mtype)]
 
     def _request_next(self, up: _Upload, now_s: float) -> Outgoing:
         up.next_resend_s = now_s + self.item_timeout_s
         seq = len(up.items)
         ts, tc = up.peer
         if up.legacy:
-            msg = mav.MAVLink_mission_request_message(ts, tc, seq, _MISSION)
+            msg = mav.MAVLink_mission_request_message(ts, tc, seq, up.mtype)
         else:
-            msg = mav.MAVLink_mission_request_int_message(ts, tc, seq, _MISSION)
+            msg = mav.MAVLink_mission_request_int_message(ts, tc, seq, up.mtype)
         return Outgoing(msg, up.peer)
 
     def _on_ack(self, msg: Any, now_s: float) -> list[Outgoing]:
@@ -291,7 +341,7 @@ class MissionServer:
         if (
             up is not None
             and up.peer == source_of(msg)
-            and _mission_type(msg) == _MISSION
+            and _mission_type(msg) == up.mtype
             and int(msg.type) != mav.MAV_MISSION_ACCEPTED
             and is_for_us(msg, self.sysid, self.compid, allow_broadcast=False)
         ):
@@ -307,8 +357,8 @@ class MissionServer:
             return []
         peer = source_of(msg)
         mtype = _mission_type(msg)
-        if mtype == _MISSION:
-            count = len(self._mission)
+        if mtype in self._plans:
+            count = len(self._plans[mtype].items)
         elif mtype in _EMPTY_PLANS:
             count = 0
         else:
@@ -321,13 +371,16 @@ class MissionServer:
         peer = source_of(msg)
         mtype = _mission_type(msg)
         seq = int(msg.seq)
-        if mtype != _MISSION and mtype not in _EMPTY_PLANS:
+        if mtype not in self._plans and mtype not in _EMPTY_PLANS:
             return self._refuse(peer, mav.MAV_MISSION_UNSUPPORTED, _plan_unsupported(mtype), mtype)
-        if mtype != _MISSION or seq >= len(self._mission):
+        store = self._plans.get(mtype)
+        if store is None or seq >= len(store.items):
+            name = store.name if store is not None else "Mission"
             return self._refuse(
-                peer, mav.MAV_MISSION_INVALID_SEQUENCE, f"Mission has no item {seq}", mtype
+                peer, mav.MAV_MISSION_INVALID_SEQUENCE, f"{name} has no item {seq}", mtype
             )
-        item = replace(self._mission[seq], seq=seq, current=int(seq == self._current))
+        current = int(mtype == _MISSION and seq == self._current)
+        item = replace(store.items[seq], seq=seq, current=current, mission_type=mtype)
         if msg.get_type() == "MISSION_REQUEST":
             return [Outgoing(to_mission_item(item, *peer), peer)]
         return [Outgoing(to_mission_item_int(item, *peer), peer)]
@@ -339,28 +392,34 @@ class MissionServer:
             return []
         peer = source_of(msg)
         mtype = _mission_type(msg)
-        if mtype in _EMPTY_PLANS:
+        if mtype not in self._plans and mtype in _EMPTY_PLANS:
             return [self._ack(peer, mav.MAV_MISSION_ACCEPTED, mtype)]
-        if mtype not in (_MISSION, mav.MAV_MISSION_TYPE_ALL):
+        if mtype not in self._plans and mtype != _ALL:
             return self._refuse(peer, mav.MAV_MISSION_UNSUPPORTED, _plan_unsupported(mtype), mtype)
         if self._upload is not None:
             if self._upload.peer != peer:
+                name = self._plans[mtype].name if mtype in self._plans else "Mission"
                 return self._refuse(
-                    peer, mav.MAV_MISSION_DENIED, "Mission clear refused: busy", mtype
+                    peer, mav.MAV_MISSION_DENIED, f"{name} clear refused: busy", mtype
                 )
             self._upload = None
         return self._clear(peer, mtype)
 
     def _clear(self, peer: Peer, mtype: int) -> list[Outgoing]:
-        if self._on_clear is not None:
-            try:
-                self._on_clear()
-            except MissionRejected as rej:
-                return self._refuse(
-                    peer, rej.result, f"Mission clear refused: {rej.describe()}", mtype
-                )
-        self._mission = []
-        self._current = 0
+        """Clear one plan type, or every stored one for MAV_MISSION_TYPE_ALL (the mission
+        first: if it refuses, nothing is cleared)."""
+        for t in (list(self._plans) if mtype == _ALL else [mtype]):
+            store = self._plans[t]
+            if store.on_clear is not None:
+                try:
+                    store.on_clear()
+                except MissionRejected as rej:
+                    return self._refuse(
+                        peer, rej.result, f"{store.name} clear refused: {rej.describe()}", mtype
+                    )
+            store.items = []
+            if t == _MISSION:
+                self._current = 0
         return [self._ack(peer, mav.MAV_MISSION_ACCEPTED, mtype)]
 
     def _on_set_current_msg(self, msg: Any, now_s: float) -> list[Outgoing]:
