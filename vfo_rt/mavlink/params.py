@@ -94,6 +94,8 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _p("VFO_SETTLE_V", REAL32, 0.02, 0.001, 1.0, "m/s", "At rest: mean speed below this"),
     _p("VFO_SETTLE_W", REAL32, 0.05, 0.001, 1.0, "rad/s", "At rest: mean turn rate below this"),
     _p("VFO_REVERSE", INT8, 0, 0, 1, "", "1: the law may back up inside a forward segment"),
+    _p("FENCE_ENABLE", INT8, 1, 0, 1, "",
+       "1: the service enforces its geofence (uploads checked, HOLD on breach); 0: stored only"),
 )
 
 # The paper's setting (Tables 1-4): its profile and final stage, limits off, reversing allowed.

@@ -46,13 +46,23 @@ def heartbeat(mode: int, armed: bool, critical: bool = False) -> Any:
 
 
 def sys_status(odometry_ok: bool, load_share: float, bad_frames: int, sensors: int = SENSORS,
-               voltage_mv: int = 0, battery: tuple[int, int, int] | None = None) -> Any:
+               voltage_mv: int = 0, battery: tuple[int, int, int] | None = None,
+               fence: tuple[bool, bool] | None = None) -> Any:
     """`sensors` present and enabled, healthy while the odometry is (the fence always).
-    `battery`: the autopilot's (voltage mV, current cA, remaining %), else unknown."""
+    `battery`: the autopilot's (voltage mV, current cA, remaining %), else unknown.
+    `fence`: (enabled, breached) of a stored fence: the geofence bit is present, enabled
+    as it is, healthy unless breached."""
     health = (sensors if odometry_ok else 0) | FENCE
+    present = enabled = sensors
+    if fence is not None:
+        present |= FENCE
+        if fence[0]:
+            enabled |= FENCE
+        if fence[1]:
+            health &= ~FENCE
     load = int(min(1000, max(0.0, load_share) * 1000))
     volt, amps, left = battery if battery is not None else (voltage_mv, -1, -1)
-    return mav.MAVLink_sys_status_message(sensors, sensors, health, load, volt, amps, left, 0,
+    return mav.MAVLink_sys_status_message(present, enabled, health, load, volt, amps, left, 0,
                                           bad_frames & 0xFFFF, 0, 0, 0, 0)
 
 

@@ -1,6 +1,6 @@
 """The service's driving state as an explicit state machine (pure: no sockets, no clocks).
 
-The state has four orthogonal regions, each one enum; `TABLE` maps (region state, event) to a
+The state has five orthogonal regions, each one enum; `TABLE` maps (region state, event) to a
 `Step`: the region's next state and the name of the action the service must take, or a
 refusal (the text the operator is told). An event goes to every region: if any region refuses
 it, nothing changes and the first refusal (in `REGIONS` order) is the answer; otherwise each
@@ -16,6 +16,8 @@ region that has a row for it moves, and a region without a row ignores the event
   OVERRIDDEN (armed, but a pilot or failsafe took the autopilot out of GUIDED).
 - `Odometry`: whether the firmware's samples stopped coming (the odometry failsafe).
 - `Stop`: which non-AUTO mode the operator chose (HOLD or GUIDED: both stand still).
+- `Geofence`: whether the measured pose breaks the fence (the fence job): a breach stops
+  AUTO (HOLD), and AUTO / MISSION_START are refused until the pose is inside again.
 
 The mode reported to ground stations, `driving` and the rest are read from these states.
 
@@ -62,8 +64,13 @@ class Stop(Enum):
     GUIDED = "GUIDED"
 
 
-State = Phase | Engagement | Odometry | Stop
-REGIONS: tuple[type[Enum], ...] = (Phase, Engagement, Odometry, Stop)
+class Geofence(Enum):
+    INSIDE = "inside the fence"  # or no fence, or FENCE_ENABLE 0
+    BREACHED = "fence breached"
+
+
+State = Phase | Engagement | Odometry | Stop | Geofence
+REGIONS: tuple[type[Enum], ...] = (Phase, Engagement, Odometry, Stop, Geofence)
 
 
 class Event(Enum):
@@ -86,6 +93,8 @@ class Event(Enum):
     FW_ENGAGED = "autopilot armed in GUIDED"
     FW_REFUSED = "autopilot refused arming/GUIDED"  # or never confirmed it
     FW_LEFT_GUIDED = "autopilot left GUIDED"  # a pilot's switch or its own failsafe
+    FENCE_BREACH = "fence breached"  # the measured pose left the fence
+    FENCE_BACK = "fence no longer breached"  # inside again, the fence changed or disabled
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +115,8 @@ class Step:
 #   engaged / arm_refused: the final answer; reengage: GUIDED again after an override
 # overridden: say the autopilot left GUIDED; disarm: disengage the firmware
 # odom_lost / odom_back: the failsafe
-P, E, OD, S, V = Phase, Engagement, Odometry, Stop, Event
+# fence_breach / fence_back: the geofence (the service says it with the zone named)
+P, E, OD, S, G, V = Phase, Engagement, Odometry, Stop, Geofence, Event
 _HOLD = Step(P.READY, "hold")
 TABLE: dict[tuple[State, Event], Step] = {
     # ---- Phase: no mission
@@ -155,6 +165,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_READY, V.DISARM): _HOLD,
     (P.AUTO_READY, V.DROP_ARM): _HOLD,
     (P.AUTO_READY, V.FW_LEFT_GUIDED): _HOLD,
+    (P.AUTO_READY, V.FENCE_BREACH): _HOLD,
     (P.AUTO_READY, V.CLEAR): Step(P.NO_MISSION, "hold"),
     # ---- Phase: AUTO, under way
     (P.AUTO_LIVE, V.SET_AUTO): Step(),  # already in AUTO
@@ -168,6 +179,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_LIVE, V.DISARM): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.DROP_ARM): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.FW_LEFT_GUIDED): Step(P.PAUSED, "hold"),
+    (P.AUTO_LIVE, V.FENCE_BREACH): Step(P.PAUSED, "hold"),
     (P.AUTO_LIVE, V.CLEAR): Step(P.NO_MISSION, "hold"),
     (P.AUTO_STALE, V.SET_AUTO): Step(),  # already in AUTO
     (P.AUTO_STALE, V.MISSION_START): Step(P.AUTO_READY, "start_at"),
@@ -179,6 +191,7 @@ TABLE: dict[tuple[State, Event], Step] = {
     (P.AUTO_STALE, V.DISARM): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.DROP_ARM): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.FW_LEFT_GUIDED): Step(P.STALE, "hold"),
+    (P.AUTO_STALE, V.FENCE_BREACH): Step(P.STALE, "hold"),
     (P.AUTO_STALE, V.CLEAR): Step(P.NO_MISSION, "hold"),
     # ---- Engagement
     (E.DISARMED, V.ARM): Step(E.ARMING, "request_arm"),
@@ -208,8 +221,13 @@ TABLE: dict[tuple[State, Event], Step] = {
     (S.GUIDED, V.SET_HOLD): Step(S.HOLD),
     (S.GUIDED, V.SET_AUTO): Step(S.HOLD),
     (S.GUIDED, V.MISSION_START): Step(S.HOLD),
+    # ---- Geofence
+    (G.INSIDE, V.FENCE_BREACH): Step(G.BREACHED, "fence_breach"),
+    (G.BREACHED, V.FENCE_BACK): Step(G.INSIDE, "fence_back"),
+    (G.BREACHED, V.SET_AUTO): Step(refuse="AUTO: fence breached"),
+    (G.BREACHED, V.MISSION_START): Step(refuse="Mission start: fence breached"),
 }
-del P, E, OD, S, V
+del P, E, OD, S, G, V
 
 AUTO_PHASES = frozenset({Phase.AUTO_READY, Phase.AUTO_LIVE, Phase.AUTO_STALE})
 UNDER_WAY = frozenset({Phase.PAUSED, Phase.STALE, Phase.AUTO_LIVE, Phase.AUTO_STALE})
@@ -230,14 +248,15 @@ class Driving:
         self.engagement = Engagement.DISARMED
         self.odometry = Odometry.OK
         self.stop = Stop.HOLD
+        self.geofence = Geofence.INSIDE
         # Told every region change (before, after, event): the one place the log hears them.
         self.on_change: Callable[[State, State, Event], None] | None = None
         for s in states:
             self._enter(s)
 
     @property
-    def states(self) -> tuple[Phase, Engagement, Odometry, Stop]:
-        return self.phase, self.engagement, self.odometry, self.stop
+    def states(self) -> tuple[Phase, Engagement, Odometry, Stop, Geofence]:
+        return self.phase, self.engagement, self.odometry, self.stop, self.geofence
 
     def refusal(self, event: Event) -> str | None:
         """The answer if the current state refuses `event` (first region first), else None."""
@@ -273,8 +292,10 @@ class Driving:
             self.engagement = s
         elif isinstance(s, Odometry):
             self.odometry = s
-        else:
+        elif isinstance(s, Stop):
             self.stop = s
+        else:
+            self.geofence = s
 
     # ---- what the rest of the service reads
     @property

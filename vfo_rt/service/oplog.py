@@ -21,7 +21,8 @@ state_log = logging.getLogger("vfo_rt.state")  # driving-state and firmware-stat
 protocol_log = logging.getLogger("vfo_rt.protocol")  # -v: protocol messages, both ways
 
 _StatusText = mav.MAVLink_statustext_message
-_REGION = {"Phase": "mission", "Engagement": "arming", "Odometry": "odometry", "Stop": "stop mode"}
+_REGION = {"Phase": "mission", "Engagement": "arming", "Odometry": "odometry", "Stop": "stop mode",
+           "Geofence": "fence"}
 # Ground-station protocol messages shown with -v (telemetry and heartbeats are not)
 _PROTOCOL_PREFIXES = ("MISSION_", "PARAM_", "COMMAND_")
 

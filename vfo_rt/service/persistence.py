@@ -1,4 +1,4 @@
-"""What the service keeps across restarts: its parameters and its mission, in a state
+"""What the service keeps across restarts: its parameters, its mission and its fence, in a state
 directory (atomic files, written by a background thread so the loop never waits on disk)."""
 
 from __future__ import annotations
@@ -66,6 +66,28 @@ class Persistence:
             log.warning("stored mission not restored: %s", exc)
             return None
         return items, current, route
+
+    def save_fence(self, items: list[MissionItem], origin: Origin | None) -> None:
+        """The fence items (MAV_MISSION_TYPE_FENCE) and the origin they were built about."""
+        self._save("fence", {"items": [asdict(i) for i in items], "origin": origin})
+
+    def load_fence(self) -> tuple[list[MissionItem], Origin | None] | None:
+        """The stored fence (items, origin), or None (none stored, or a damaged file)."""
+        if self.store is None:
+            return None
+        saved = self.store.load("fence")
+        if not isinstance(saved, dict):
+            return None
+        try:
+            origin = saved.get("origin")
+            latlon = (float(origin[0]), float(origin[1])) if origin else None
+            if latlon is not None and not valid_origin(*latlon):
+                latlon = None
+            items = [MissionItem(**d) for d in saved.get("items", [])]
+        except (TypeError, ValueError, IndexError) as exc:
+            log.warning("stored fence not restored: %s", exc)
+            return None
+        return items, latlon
 
     def _save(self, name: str, obj: Any) -> None:
         if self._saver is not None:

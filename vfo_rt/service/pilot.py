@@ -36,6 +36,7 @@ from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
 from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
+from vfo_rt.service.fencing import Fencing
 from vfo_rt.service.oplog import log_protocol
 from vfo_rt.service.streams import Streams
 
@@ -49,7 +50,7 @@ _MODE_EVENTS = {modes.HOLD: Event.SET_HOLD, modes.GUIDED: Event.SET_GUIDED}
 _LOUD = frozenset({Event.STOP, Event.CLEAR})  # "HOLD: why" told to the operator
 
 
-class Pilot:
+class Pilot(Fencing):
     # wired by the service
     fw: FirmwareSide
     vehicle: Link
@@ -77,6 +78,7 @@ class Pilot:
         self._mission_dirty = False
         self._stepped_seq = -1
         self._reported_passes = 0
+        self._init_fencing()
 
     # ---- the driving state, read --------------------------------------------------------
     @property
@@ -176,6 +178,8 @@ class Pilot:
             self.last_u = (0.0, 0.0)
             self.vehicle.send(self.fw.setpoint(0.0, 0.0, odom.time_boot_ms))
             self._outbox += statustext(SEV_CRIT, f"Odometry lost (> {self._odom_tmo:g} s): stopped")
+        elif action in ("fence_breach", "fence_back"):
+            pass  # the fence job says it, naming the zone and the place
         elif action == "odom_back":
             if ctl is not None:
                 ctl.resync()  # the rover may have moved and turned during the gap
@@ -218,6 +222,7 @@ class Pilot:
             self._event(Event.ODOM_BACK)
 
     def _origin_changed(self) -> None:
+        self._fence_origin_changed()
         if self.route is not None and any(it.is_global for it in self.route.items[1:]):
             if self.drive.under_way:
                 self._outbox += statustext(SEV_WARN, "Firmware origin changed: AUTO "
@@ -364,9 +369,11 @@ class Pilot:
         # Before the firmware tells its origin, the one the mission was planned with stands in.
         origin = self.fw.origin_latlon or self.saved_origin
         try:
-            return build_route(items, self._route_settings(), origin, start)
+            route = build_route(items, self._route_settings(), origin, start)
         except RouteError as exc:
             raise MissionRejected(exc.result, exc.message, exc.seq) from exc
+        self._fence_check_route(route)  # its predicted path must stay inside the fence
+        return route
 
     def _replace_mission(self, items: list[MissionItem], route: Route) -> int | None:
         """A complete, accepted upload: swap atomically. Under way, driving continues toward

@@ -131,6 +131,7 @@ class Service(Pilot):
         self.sched = Scheduler.of(schedule(self))
         self._control_log = open(config.control_log, "a") if config.control_log else None  # noqa: SIM115
         self.params.add_listener(self._on_param)
+        self._restore_fence_file()  # first: the mission restored next must fit in it
         self._restore_mission()
         self.vehicle.on_connect = self._on_vehicle_connect
 
@@ -145,6 +146,16 @@ class Service(Pilot):
             self._install_route(route, route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
             log.info("restored mission: %d way-points (mode HOLD, disarmed)", route.n_waypoints)
 
+    def _restore_fence_file(self) -> None:
+        restored = self.persist.load_fence()
+        if restored is None:
+            return
+        items, origin = restored
+        if self._restore_fence(items, origin):
+            log.info("restored fence: %d zones", len(self.fence.zones))
+        else:
+            log.warning("stored fence not restored: it no longer builds")
+
     def _set_saved_origin(self, origin: tuple[float, float] | None) -> None:
         self.saved_origin = origin
 
@@ -158,6 +169,10 @@ class Service(Pilot):
             self._mission_dirty = False
             self._save_mission()
             out.append(Outgoing(self.streams.mission_current(), None))
+        if self._fence_dirty:
+            self._fence_dirty = False
+            self.persist.save_fence(self.missions.plan(mav.MAV_MISSION_TYPE_FENCE),
+                                    self.fence_origin)
         return out
 
     def _handle_params(self, m: Any, wall_s: float) -> list[Outgoing]:
@@ -241,6 +256,8 @@ class Service(Pilot):
         try:
             if name == "VFO_ODOM_TMO":
                 self._odom_tmo = max(float(value), self.fw.min_odometry_timeout_s() or 0.0)
+            elif name == "FENCE_ENABLE":
+                self._fence_enable_changed()
             elif name in ROUTE_PARAMS:
                 self._replan(f"{name} change")
             elif name in CONTROLLER_PARAMS and self.ctl is not None:

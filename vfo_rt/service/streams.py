@@ -35,6 +35,7 @@ DEFAULT_STREAMS: dict[int, float] = {
     mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: 0.2,
     mav.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
+    mav.MAVLINK_MSG_ID_FENCE_STATUS: 1.0,  # only while a fence is stored
 }
 MIN_STREAM_INTERVAL_S = 0.002
 STATS_REFRESH_S = 1.0  # the percentiles cost ~1 ms over the full window: not every tick
@@ -59,6 +60,11 @@ class Source(Protocol):
     last_u: tuple[float, float]  # the latest command (rad/s, m/s)
     saved_origin: tuple[float, float] | None  # the stored mission's origin
     forwarder: Any  # router.Forwarder: .battery, the autopilot's SYS_STATUS battery fields
+    fence: Any  # mission.fence.Fence
+    fence_enabled: bool
+    fence_breach: str | None
+
+    def fence_status_msg(self) -> Any | None: ...
 
 
 class Streams:
@@ -78,6 +84,7 @@ class Streams:
             mav.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
             mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self.gps_origin,
             mav.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: self.named_values,
+            mav.MAVLINK_MSG_ID_FENCE_STATUS: self.src.fence_status_msg,
         }
         self.intervals = dict(DEFAULT_STREAMS)  # s; inf: off
         self._next: dict[int, float] = {}
@@ -158,8 +165,10 @@ class Streams:
     def sys_status(self) -> Any:
         s = self.src
         ok = not s.drive.odom_lost and s.fw.odom is not None
+        fence = None if s.fence.empty else (s.fence_enabled, s.fence_breach is not None)
         return tm.sys_status(ok, s.cpu_share, s.counters.bad_frames,
-                             battery=s.forwarder.battery)  # the autopilot's battery, merged
+                             battery=s.forwarder.battery,  # the autopilot's battery, merged
+                             fence=fence)
 
     def local_position(self) -> Any:
         o = self.src.fw.odom
