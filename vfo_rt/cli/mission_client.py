@@ -102,9 +102,11 @@ class _Link:
     """Sends to one target and receives only what that target addresses to us."""
 
     def __init__(
-        self, conn: Any, target_system: int, target_component: int, timeout_s: float, retries: int
+        self, conn: Any, target_system: int, target_component: int, timeout_s: float,
+        retries: int, mission_type: int = _MISSION,
     ) -> None:
         self.conn = conn
+        self.mtype = mission_type
         self.ts = target_system
         self.tc = target_component
         self.timeout_s = timeout_s
@@ -126,7 +128,9 @@ class _Link:
         to = int(getattr(msg, "target_system", 0))
         if to not in (0, self.conn.source_system):
             return False
-        return int(getattr(msg, "mission_type", _MISSION)) == _MISSION
+        if msg.get_type() == "STATUSTEXT":  # the reason for a refusal, whatever the type
+            return True
+        return int(getattr(msg, "mission_type", _MISSION)) == self.mtype
 
     def drain(self, limit: int = 256) -> None:
         """Drop what is already queued (say, a late reply to an earlier transfer) so it cannot
@@ -247,22 +251,25 @@ def upload(
     retries: int = ITEM_RETRIES,
     progress: Progress | None = None,
     said_wait_s: float = 0.0,
+    mission_type: int = _MISSION,
 ) -> list[str]:
     """Write `items` (row 0 = home, renumbered in the given order) to the vehicle's mission.
     Returns what the vehicle said meanwhile (STATUSTEXT; vfo-rt says the planned mission's size
     and predicted time right after its ACK: `said_wait_s` waits that long for it). A refusal
-    raises MissionTransferError with the vehicle's reason in it."""
-    link = _Link(conn, target_system, target_component, timeout_s, retries)
+    raises MissionTransferError with the vehicle's reason in it. `mission_type`: another plan
+    (MAV_MISSION_TYPE_FENCE: the fence items, no home row)."""
+    link = _Link(conn, target_system, target_component, timeout_s, retries, mission_type)
     rows = [
         it
-        if it.seq == i and it.mission_type == _MISSION
-        else replace(it, seq=i, mission_type=_MISSION)
+        if it.seq == i and it.mission_type == mission_type
+        else replace(it, seq=i, mission_type=mission_type)
         for i, it in enumerate(items)
     ]
     total = len(rows)
     if total > 0xFFFF:  # MISSION_COUNT.count is uint16
         raise ValueError(f"{total} items: a MAVLink mission holds at most 65535")
-    count_msg = mav.MAVLink_mission_count_message(target_system, target_component, total, _MISSION)
+    count_msg = mav.MAVLink_mission_count_message(
+        target_system, target_component, total, mission_type)
     types = ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"]
     last: Any = count_msg  # what to re-send if the vehicle goes quiet
     sent = 0  # rows sent so far (highest requested seq + 1)
@@ -321,11 +328,12 @@ def download(
     timeout_s: float = ITEM_TIMEOUT_S,
     retries: int = ITEM_RETRIES,
     progress: Progress | None = None,
+    mission_type: int = _MISSION,
 ) -> list[MissionItem]:
-    """Read the vehicle's mission (row 0 = home)."""
-    link = _Link(conn, target_system, target_component, timeout_s, retries)
+    """Read the vehicle's mission (row 0 = home), or another plan type's items."""
+    link = _Link(conn, target_system, target_component, timeout_s, retries, mission_type)
     count = link.exchange(
-        mav.MAVLink_mission_request_list_message(target_system, target_component, _MISSION),
+        mav.MAVLink_mission_request_list_message(target_system, target_component, mission_type),
         ["MISSION_COUNT", "MISSION_ACK"],
         "download: MISSION_REQUEST_LIST",
     )
@@ -335,7 +343,8 @@ def download(
     items: list[MissionItem] = []
     for seq in range(total):
         msg = link.exchange(
-            mav.MAVLink_mission_request_int_message(target_system, target_component, seq, _MISSION),
+            mav.MAVLink_mission_request_int_message(
+                target_system, target_component, seq, mission_type),
             ["MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"],
             f"download: item {seq}",
             accept=lambda m, s=seq: m.get_type() == "MISSION_ACK" or int(m.seq) == s,
@@ -347,7 +356,8 @@ def download(
             progress(seq + 1, total)
     if total:  # tells the vehicle the transfer is complete; nothing to ack for an empty list
         link.send(
-            mav.MAVLink_mission_ack_message(target_system, target_component, _ACCEPTED, _MISSION)
+            mav.MAVLink_mission_ack_message(
+                target_system, target_component, _ACCEPTED, mission_type)
         )
     return items
 
@@ -359,11 +369,12 @@ def clear(
     target_component: int = 1,
     timeout_s: float = ITEM_TIMEOUT_S,
     retries: int = ITEM_RETRIES,
+    mission_type: int = _MISSION,
 ) -> None:
-    """Delete the vehicle's mission."""
-    link = _Link(conn, target_system, target_component, timeout_s, retries)
+    """Delete the vehicle's mission (or another plan type)."""
+    link = _Link(conn, target_system, target_component, timeout_s, retries, mission_type)
     ack = link.exchange(
-        mav.MAVLink_mission_clear_all_message(target_system, target_component, _MISSION),
+        mav.MAVLink_mission_clear_all_message(target_system, target_component, mission_type),
         ["MISSION_ACK"],
         "clear: MISSION_CLEAR_ALL",
     )

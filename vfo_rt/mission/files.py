@@ -5,6 +5,12 @@ and keeps exactly what the file says; whether a mission makes sense (NaN coordin
 unsupported commands, way-points far from home) is `vfo_rt.mission.route.check_mission`'s call,
 which every tool runs on what the reader gives, as the service runs it on an upload.
 
+A `.plan`'s `geoFence` (QGroundControl's version 2: `polygons` [{polygon: [[lat, lon], ...],
+inclusion, version 1}], `circles` [{circle: {center: [lat, lon], radius}, inclusion, version
+1}], optional `breachReturn` [lat, lon, alt]) is read as MAV_MISSION_TYPE_FENCE items
+(`read_plan_file`, `parse_plan_fence`) and written back by `format_plan(..., fence=)`; the
+mapping is `vfo_rt.mission.plan_fence`'s.
+
 Floats are written as the shortest decimal that reads back to the same double, in positional
 notation (no exponent, which some ground stations do not parse). That is lossless, unlike the
 `%f` (6 decimals, ~0.1 m in latitude) that pymavlink's `mavwp` writes.
@@ -23,6 +29,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.plan_fence import geofence_items, geofence_json
 from vfo_rt.mission.route import CMD_SPEED, RouteSettings
 
 WPL_HEADER = "QGC WPL 110"
@@ -265,6 +272,19 @@ def parse_plan(text: str, source: str = "<plan>") -> list[MissionItem]:
     return rows
 
 
+def parse_plan_fence(text: str, source: str = "<plan>") -> list[MissionItem]:
+    """A .plan's geoFence -> fence items (seq from 0, MAV_MISSION_TYPE_FENCE); [] for a plan
+    without one. Syntax only: whether the fence makes sense is vfo_rt.mission.fence's call."""
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise MissionFileError(source, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    try:
+        return geofence_items(doc.get("geoFence") if isinstance(doc, dict) else None)
+    except ValueError as exc:
+        raise MissionFileError(source, str(exc)) from None
+
+
 def _json_number(value: float) -> float | None:
     return None if math.isnan(value) else value
 
@@ -278,10 +298,19 @@ def mission_cruise_speed(items: Iterable[MissionItem], default_mps: float | None
     return RouteSettings().u2_mps if default_mps is None else default_mps
 
 
-def format_plan(items: Iterable[MissionItem], cruise_speed_mps: float | None = None) -> str:
+def _geofence(fence: Iterable[MissionItem]) -> dict:
+    try:
+        return geofence_json(fence)
+    except ValueError as exc:
+        raise MissionFileError("<plan>", str(exc)) from None
+
+
+def format_plan(items: Iterable[MissionItem], cruise_speed_mps: float | None = None,
+                fence: Iterable[MissionItem] = ()) -> str:
     """Items -> .plan JSON. Row 0 is the home: only its x/y/z survive (plannedHomePosition).
     doJumpId = seq, so DO_JUMP param1 needs no mapping. `current` has no place in a .plan.
-    cruiseSpeed is `mission_cruise_speed(items, cruise_speed_mps)`."""
+    cruiseSpeed is `mission_cruise_speed(items, cruise_speed_mps)`; `fence` items go to
+    geoFence (see plan_fence.geofence_json)."""
     rows = list(items)
     speed_mps = mission_cruise_speed(rows, cruise_speed_mps)
     home = rows[0] if rows else MissionItem(seq=0, frame=0, command=mav.MAV_CMD_NAV_WAYPOINT)
@@ -301,7 +330,7 @@ def format_plan(items: Iterable[MissionItem], cruise_speed_mps: float | None = N
     ]
     doc = {
         "fileType": "Plan",
-        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "geoFence": _geofence(fence),
         "groundStation": "vfo-rt",
         "mission": {
             # QGC uses the speeds only for time estimates; it expects both keys (a rover
@@ -338,14 +367,28 @@ def read_mission_file(path: str | Path) -> list[MissionItem]:
     return parse_wpl(text, source)
 
 
+def read_plan_file(path: str | Path) -> tuple[list[MissionItem], list[MissionItem] | None]:
+    """(mission items, fence items) of a mission file: a .plan's fence is its geoFence ([]
+    when it has none: a .plan is the whole plan); a WPL file carries no fence (None)."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise MissionFileError(source, "not a text file (invalid UTF-8)") from None
+    if text.lstrip().startswith("{"):
+        return parse_plan(text, source), parse_plan_fence(text, source)
+    return parse_wpl(text, source), None
+
+
 def write_mission_file(
-    path: str | Path, items: Iterable[MissionItem], cruise_speed_mps: float | None = None
+    path: str | Path, items: Iterable[MissionItem], cruise_speed_mps: float | None = None,
+    fence: Iterable[MissionItem] = (),
 ) -> None:
-    """Write .plan JSON for a `.plan` path (cruise speed as in format_plan), QGC WPL 110
-    otherwise."""
+    """Write .plan JSON for a `.plan` path (cruise speed and fence as in format_plan), QGC WPL
+    110 otherwise (the mission only)."""
     p = Path(path)
     if p.suffix.lower() == ".plan":
-        text = format_plan(items, cruise_speed_mps)
+        text = format_plan(items, cruise_speed_mps, fence)
     else:
         text = format_wpl(items)
     p.write_text(text, encoding="utf-8")
