@@ -187,3 +187,27 @@ def test_items_out_of_sequence():
 def test_a_repeated_closing_vertex_is_tolerated():
     f = build_fence(poly(CMD_POLY_INC, [*SQUARE, SQUARE[0]]))
     assert len(f.zones[0].xs_m) == 4 and f.point_breach(2, 2) is None
+
+
+def test_too_many_items():
+    from vfo_rt.mission.fence import MAX_ITEMS
+
+    items = [circle(CMD_CIRCLE_EXC, 100.0 + k, 0.0, 0.1, seq=k) for k in range(MAX_ITEMS + 1)]
+    e = refusal(items)
+    assert e.result == mav.MAV_MISSION_NO_SPACE and e.seq is None
+    assert len(build_fence(items[:MAX_ITEMS]).zones) == MAX_ITEMS
+
+
+def test_the_point_test_agrees_with_the_vectorised_one():
+    rng = np.random.default_rng(3)
+    star = [(math.cos(a) * (4 if k % 2 else 1.5), math.sin(a) * (4 if k % 2 else 1.5))
+            for k, a in enumerate(np.linspace(0, 2 * math.pi, 14, endpoint=False))]
+    items = poly(CMD_POLY_INC, star) + [circle(CMD_CIRCLE_EXC, 1.0, 1.0, 0.7, seq=14)]
+    f = build_fence(items)
+    xs, ys = rng.uniform(-5, 5, 3000), rng.uniform(-5, 5, 3000)
+    xs[:14] = [p[0] for p in star]  # the vertices themselves: on the boundary
+    ys[:14] = [p[1] for p in star]
+    for z in f.zones:
+        vec = z.signed_outside_m(xs, ys) > 0.0
+        assert [z.breaks(x, y) for x, y in zip(xs, ys)] == list(vec)
+    assert not any(f.zones[0].breaks(x, y) for x, y in star)

@@ -229,3 +229,12 @@ def test_restore_a_fence():
     assert r.server.plan(FENCE) == fence_items() and r.server.mission == []
     (o,) = r.send(mav.MAVLink_mission_request_list_message(*VEH, FENCE))
     assert o.msg.count == 4
+
+
+def test_a_fence_over_its_own_limit_is_refused_at_the_count():
+    r = Rig()
+    r.server.register_plan(FENCE, "Fence", r._validate, r._replace, r._clear, max_items=8)
+    out = r.send(mav.MAVLink_mission_count_message(*VEH, 9, FENCE))
+    assert acks(out) == [(mav.MAV_MISSION_NO_SPACE, FENCE)] and "Fence too long: 9 > 8" in texts(out)
+    assert r.server.upload_peer is None
+    assert acks(r.upload(fence_items(8))) == [(mav.MAV_MISSION_ACCEPTED, FENCE)]

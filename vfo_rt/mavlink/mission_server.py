@@ -69,6 +69,7 @@ class _Plan:
     on_replace: Callable[[list[MissionItem], object], int | None]
     on_clear: Callable[[], None] | None = None
     items: list[MissionItem] = field(default_factory=list)
+    max_items: int | None = None  # None: the server's
 
     def rejected(self, detail: str) -> str:
         return rejection_text(detail) if self.name == "Mission" else f"{self.name} rejected: {detail}"
@@ -147,12 +148,14 @@ class MissionServer:
         validate: Callable[[list[MissionItem]], object],
         on_replace: Callable[[list[MissionItem], object], None],
         on_clear: Callable[[], None] | None = None,
+        max_items: int | None = None,
     ) -> None:
         """Store plans of `mtype` (e.g. MAV_MISSION_TYPE_FENCE), with callbacks as the
-        mission's: an upload replaces the stored plan only once complete and validated."""
+        mission's: an upload replaces the stored plan only once complete and validated.
+        A MISSION_COUNT above `max_items` (default: the server's) is refused at once."""
         if mtype in (_MISSION, _ALL):
             raise ValueError(f"plan type {mtype} can't be registered")
-        self._plans[mtype] = _Plan(name, validate, on_replace, on_clear)
+        self._plans[mtype] = _Plan(name, validate, on_replace, on_clear, max_items=max_items)
 
     # ---- state -------------------------------------------------------------------------
 
@@ -257,10 +260,10 @@ class MissionServer:
         self._upload = None
         if count == 0:
             return self._clear(peer, mtype)
-        if count > self.max_items:
+        limit = self.max_items if plan.max_items is None else plan.max_items
+        if count > limit:
             return self._refuse(
-                peer, mav.MAV_MISSION_NO_SPACE,
-                f"{plan.name} too long: {count} > {self.max_items}", mtype)
+                peer, mav.MAV_MISSION_NO_SPACE, f"{plan.name} too long: {count} > {limit}", mtype)
         up = _Upload(peer=peer, count=count, mtype=mtype, next_resend_s=now_s,
                      last_progress_s=now_s)
         self._upload = up

@@ -34,6 +34,8 @@ CMD_CIRCLE_INC = mav.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION  # 5003
 CMD_CIRCLE_EXC = mav.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION  # 5004
 FENCE_COMMANDS = (CMD_POLY_INC, CMD_POLY_EXC, CMD_CIRCLE_INC, CMD_CIRCLE_EXC, CMD_RETURN)
 MAX_VERTICES = 255  # ArduPilot stores a polygon's vertex count in one byte
+MAX_ITEMS = 1000  # bounds the per-tick breach test and the upload check (ArduPilot's own
+# fence storage holds a few hundred points)
 _CHUNK = 4096  # points per block in the vectorised tests (bounds the points x edges arrays)
 
 
@@ -66,6 +68,15 @@ class Zone:
     def is_circle(self) -> bool:
         return self.radius_m > 0.0
 
+    def breaks(self, x: float, y: float) -> bool:
+        """One point on the wrong side (boundary: inside), in plain floats: the per-tick
+        test, cheaper than numpy's set-up for a single point."""
+        if self.is_circle:
+            inside = math.hypot(x - self.xs_m[0], y - self.ys_m[0]) <= self.radius_m
+        else:
+            inside = _inside_ring(x, y, self.xs_m, self.ys_m)
+        return inside != self.inclusion
+
     def signed_outside_m(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         """Per point: how far it is on the wrong side of this zone (> 0: breach), negative
         when on the right side (the distance to the boundary), 0 on the boundary."""
@@ -73,7 +84,7 @@ class Zone:
             d = np.hypot(xs - self.xs_m[0], ys - self.ys_m[0]) - self.radius_m
         else:
             dist = _boundary_distance(xs, ys, self.xs_m, self.ys_m)
-            inside = _inside_polygon(xs, ys, self.xs_m, self.ys_m)
+            inside = _crossing_parity(xs, ys, self.xs_m, self.ys_m) | (dist <= 1e-9)
             d = np.where(inside, -dist, dist)
         return d if self.inclusion else -d
 
@@ -107,9 +118,8 @@ class Fence:
     def point_breach(self, x_m: float, y_m: float) -> str | None:
         """The first zone the point (x north, y east, m) breaks, e.g. "outside inclusion
         polygon 1", or None inside the fence."""
-        xs, ys = np.array([x_m], float), np.array([y_m], float)
         for z in self.zones:
-            if z.signed_outside_m(xs, ys)[0] > 0.0:
+            if z.breaks(x_m, y_m):
                 return f"{'outside' if z.inclusion else 'inside'} {z.name}"
         return None
 
@@ -172,6 +182,9 @@ def build_fence(items: Sequence[MissionItem],
     count that is not the polygon's, fewer than 3 vertices, a radius <= 0, a polygon that
     crosses itself (or has no area), a second return point."""
     items = tuple(items)
+    if len(items) > MAX_ITEMS:
+        raise FenceError(None, mav.MAV_MISSION_NO_SPACE,
+                         f"{len(items)} fence items, at most {MAX_ITEMS}")
     zones: list[Zone] = []
     counts = {(True, False): 0, (False, False): 0, (True, True): 0, (False, True): 0}
     ret: MissionItem | None = None
@@ -283,12 +296,32 @@ def _self_crossing(xs: np.ndarray, ys: np.ndarray) -> tuple[int, int] | None:
     return int(i[bad[0]]), int(j[bad[0]])
 
 
-# --- vectorised point tests ----------------------------------------------------------------
+# --- point tests ---------------------------------------------------------------------------
 
 
-def _inside_polygon(xs: np.ndarray, ys: np.ndarray, px: Sequence[float],
-                    py: Sequence[float]) -> np.ndarray:
-    """Crossing-number test, points x edges in blocks; boundary points count as inside."""
+def _inside_ring(x: float, y: float, px: Sequence[float], py: Sequence[float]) -> bool:
+    """Crossing number for one point; on an edge counts as inside."""
+    odd = False
+    n = len(px)
+    ax, ay = px[-1], py[-1]
+    for k in range(n):
+        bx, by = px[k], py[k]
+        ex, ey = bx - ax, by - ay
+        len2 = ex * ex + ey * ey
+        t = ((x - ax) * ex + (y - ay) * ey) / len2 if len2 > 0.0 else 0.0
+        t = min(1.0, max(0.0, t))
+        if math.hypot(x - ax - t * ex, y - ay - t * ey) <= 1e-9:
+            return True
+        if (ay > y) != (by > y) and x < ax + (y - ay) * ex / ey:
+            odd = not odd
+        ax, ay = bx, by
+    return odd
+
+
+def _crossing_parity(xs: np.ndarray, ys: np.ndarray, px: Sequence[float],
+                     py: Sequence[float]) -> np.ndarray:
+    """Crossing-number test, points x edges in blocks (a boundary point may fall either
+    way: the caller adds the points on an edge)."""
     ax, ay = np.asarray(px), np.asarray(py)
     bx, by = np.roll(ax, -1), np.roll(ay, -1)
     out = np.empty(xs.size, bool)
@@ -300,8 +333,7 @@ def _inside_polygon(xs: np.ndarray, ys: np.ndarray, px: Sequence[float],
             x_cross = ax + (y - ay) * (bx - ax) / (by - ay)
         odd = np.count_nonzero(straddle & (x < x_cross), axis=1) % 2 == 1
         out[s:s + _CHUNK] = odd
-    on_edge = _boundary_distance(xs, ys, px, py) <= 1e-9
-    return out | on_edge
+    return out
 
 
 def _boundary_distance(xs: np.ndarray, ys: np.ndarray, px: Sequence[float],

@@ -32,7 +32,7 @@ from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, statustext
-from vfo_rt.mission.fence import Fence, FenceError, build_fence
+from vfo_rt.mission.fence import MAX_ITEMS, Fence, FenceError, build_fence
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route
 from vfo_rt.service.driving import Driving, Event
@@ -75,7 +75,7 @@ class Fencing:
         self.fence_breach_ms = 0  # FENCE_STATUS.breach_time (firmware time)
         self._fence_dirty = False  # to be saved
         self.missions.register_plan(FENCE_TYPE, "Fence", self._validate_fence,
-                                    self._replace_fence, self._clear_fence)
+                                    self._replace_fence, self._clear_fence, MAX_ITEMS)
 
     # ---- what the rest reads ------------------------------------------------------------
     @property
@@ -176,12 +176,15 @@ class Fencing:
         except FenceError as exc:
             self._outbox += statustext(SEV_WARN, f"Fence not rebuilt: {exc}")
 
-    def _fence_enable_changed(self) -> None:
+    def _fence_recheck(self, why: str) -> None:
+        """After a change the upload check did not see (the fence turned on, controller
+        parameters): say if the mission's predicted path now leaves the fence. It is not
+        undone; the fence job stops the rover where a breach happens."""
         if self.fence_enabled and self.route is not None:
             breach = self._path_breach(self.route, self.fence)
             if breach is not None:
                 self._outbox += statustext(
-                    SEV_WARN, f"Fence on, but the mission's {breach.describe('predicted path')}")
+                    SEV_WARN, f"{why}, but the mission's {breach.describe('predicted path')}")
 
     # ---- the job --------------------------------------------------------------------------
     def job_fence(self, loop_s: float, wall_s: float) -> None:

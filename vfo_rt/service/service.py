@@ -257,11 +257,12 @@ class Service(Pilot):
             if name == "VFO_ODOM_TMO":
                 self._odom_tmo = max(float(value), self.fw.min_odometry_timeout_s() or 0.0)
             elif name == "FENCE_ENABLE":
-                self._fence_enable_changed()
+                self._fence_recheck("Fence on")
             elif name in ROUTE_PARAMS:
                 self._replan(f"{name} change")
             elif name in CONTROLLER_PARAMS and self.ctl is not None:
                 self.ctl.set_config(self._controller_config())
+                self._fence_recheck(f"{name} set")
         except Exception as exc:  # the value is stored already; say it is not in use
             self.counters.exceptions += 1
             log.exception("applying %s", name)
