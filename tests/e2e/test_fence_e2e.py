@@ -201,6 +201,52 @@ def test_a_qgc_plan_with_a_geofence_round_trips_through_the_mission_tool(tmp_pat
         procs.close()
 
 
+def small_plan(wps: list[tuple[float, float]], box: tuple[float, float, float, float]) -> str:
+    """A .plan about vfo-sim's home: way-points (north, east m) and one inclusion box
+    (n0, n1, e0, e1)."""
+    def ll(n: float, e: float) -> list[float]:
+        return [round(v, 7) for v in ned_to_latlon(n, e, *HOME)]
+
+    n0, n1, e0, e1 = box
+    items = [{"autoContinue": True, "command": 16, "doJumpId": k, "frame": 3,
+              "params": [0, 0.05, 0, None, *ll(n, e), 0], "type": "SimpleItem"}
+             for k, (n, e) in enumerate(wps, start=1)]
+    return json.dumps({
+        "fileType": "Plan", "version": 1,
+        "geoFence": {"circles": [], "version": 2, "polygons": [
+            {"inclusion": True, "version": 1,
+             "polygon": [ll(n0, e0), ll(n0, e1), ll(n1, e1), ll(n1, e0)]}]},
+        "mission": {"items": items, "plannedHomePosition": [HOME[0], HOME[1], 0], "version": 2}})
+
+
+def test_a_plan_replacing_a_clashing_mission_and_fence_is_uploaded_in_an_order_that_works(
+        tmp_path):
+    procs = Harness()
+    try:
+        _sim, port = start_sim(procs, "--lockstep")  # at the origin, facing north
+        gport = free_port()
+        procs.start(["-m", "vfo_rt.cli", "run", "--vehicle", f"tcp:127.0.0.1:{port}", "--gcs",
+                     f"udpout:127.0.0.1:{gport}", "--clock", "vehicle", "--no-state"])
+        url = f"udpin:127.0.0.1:{gport}"
+        a, b = tmp_path / "a.plan", tmp_path / "b.plan"
+        a.write_text(small_plan([(2.0, 0.0), (2.0, 2.0)], (-3.0, 3.0, -3.0, 3.0)))
+        # b's mission leaves a's box, a's mission leaves b's corridor
+        b.write_text(small_plan([(10.0, 0.0)], (-3.0, 12.0, -1.0, 1.0)))
+        r = mission_cli("upload", str(a), "--connect", url)
+        assert r.returncode == 0, r.stderr
+        r = mission_cli("upload", str(b), "--connect", url)
+        assert r.returncode == 0, r.stderr
+        assert "mission cleared first" in r.stderr
+        out = tmp_path / "down.plan"
+        assert mission_cli("download", str(out), "--connect", url).returncode == 0
+        got, want = json.loads(out.read_text()), json.loads(b.read_text())
+        assert got["geoFence"]["polygons"] == want["geoFence"]["polygons"]
+        assert [i["params"][4:6] for i in got["mission"]["items"]] == [
+            i["params"][4:6] for i in want["mission"]["items"]]
+    finally:
+        procs.close()
+
+
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install .[gcs])")
 def test_mavproxy_fence_module_uploads_and_lists(tmp_path):
     fence = [MissionItem(seq=i, frame=mav.MAV_FRAME_GLOBAL, command=CMD_POLY_INC, param1=4,

@@ -149,8 +149,9 @@ def _upload_plan(conn: Any, items: list[MissionItem], fence: list[MissionItem] |
         if _PATH_CONFLICT not in exc.message:
             raise
         mission_client.clear(conn, **target)
-        said = ["(the stored mission and the new fence clash: mission cleared first)"]
-        return said + geofence() + mission()
+        print("the vehicle's mission and the new fence clash, and its fence and the new "
+              "mission: mission cleared first", file=sys.stderr)
+        return geofence() + mission()
     return said + geofence()
 
 
