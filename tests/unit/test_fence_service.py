@@ -177,3 +177,18 @@ def test_the_fence_survives_a_new_service_and_a_mission_checked_against_it(tmp_p
     r3 = Rig(state_dir=tmp_path)
     assert r3.svc.fence.empty and r3.svc.missions.plan(FENCE) == []
     r3.svc.close()
+
+
+def test_a_global_fence_moves_with_the_firmware_origin(rig: Rig):
+    from vfo_rt.core.geo import ned_to_latlon
+
+    lat0, lon0 = rig.svc.fw.origin_latlon
+    pts = [ned_to_latlon(n, e, lat0, lon0) for n, e in LOOSE]
+    items = [MissionItem(seq=i, frame=mav.MAV_FRAME_GLOBAL, command=CMD_POLY_INC, param1=4,
+                         x=la, y=lo, mission_type=FENCE) for i, (la, lo) in enumerate(pts)]
+    assert upload_fence(rig, items).type == mav.MAV_MISSION_ACCEPTED
+    assert rig.svc.fence.zones[0].xs_m[0] == pytest.approx(-4.5, abs=0.01)  # 1e-7 deg on the wire
+    rig.svc.fw._set_origin(*ned_to_latlon(10.0, 0.0, lat0, lon0))  # the EKF origin moved north
+    rig.tick()
+    assert rig.svc.fence.zones[0].xs_m[0] == pytest.approx(-14.5, abs=0.01)
+    assert rig.svc.fence_origin == rig.svc.fw.origin_latlon
