@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.geo import ned_to_latlon
@@ -211,3 +213,27 @@ def test_the_point_test_agrees_with_the_vectorised_one():
         vec = z.signed_outside_m(xs, ys) > 0.0
         assert [z.breaks(x, y) for x, y in zip(xs, ys)] == list(vec)
     assert not any(f.zones[0].breaks(x, y) for x, y in star)
+
+
+_FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(
+    [0.0, 1.0, 3.0, 4.0, -1.0, 255.0, 256.0, 1e300]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.builds(
+    lambda cmd, frame, p1, x, y: (cmd, frame, p1, x, y),
+    st.sampled_from([CMD_POLY_INC, CMD_POLY_EXC, CMD_CIRCLE_INC, CMD_CIRCLE_EXC, CMD_RETURN, 16]),
+    st.sampled_from([LOCAL, GLOBAL, mav.MAV_FRAME_GLOBAL_INT, 7]), _FLOATS, _FLOATS, _FLOATS),
+    max_size=12))
+def test_any_items_build_or_are_refused_and_a_built_fence_answers(rows):
+    items = [MissionItem(seq=i, frame=f, command=c, param1=p1, x=x, y=y)
+             for i, (c, f, p1, x, y) in enumerate(rows)]
+    try:
+        fence = build_fence(items, HOME)
+    except FenceError as exc:
+        assert exc.result != mav.MAV_MISSION_ACCEPTED
+        return
+    for x, y in ((0.0, 0.0), (1e6, -1e6), (2.0, 2.0)):
+        assert fence.point_breach(x, y) in (None, *(f"{w} {z.name}" for z in fence.zones
+                                                    for w in ("inside", "outside")))
+    fence.path_breach(np.linspace(-5, 5, 50), np.linspace(5, -5, 50))
