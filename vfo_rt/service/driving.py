@@ -115,7 +115,7 @@ class Step:
 #   engaged / arm_refused: the final answer; reengage: GUIDED again after an override
 # overridden: say the autopilot left GUIDED; disarm: disengage the firmware
 # odom_lost / odom_back: the failsafe
-# fence_breach / fence_back: the geofence (the service says it with the zone named)
+# fence_breach / fence_back: say the breach (CRITICAL, the zone and place named) / its end
 P, E, OD, S, G, V = Phase, Engagement, Odometry, Stop, Geofence, Event
 _HOLD = Step(P.READY, "hold")
 TABLE: dict[tuple[State, Event], Step] = {

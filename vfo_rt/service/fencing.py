@@ -38,7 +38,7 @@ from vfo_rt.mission.route import Route
 from vfo_rt.service.driving import Driving, Event
 
 FENCE_TYPE = mav.MAV_MISSION_TYPE_FENCE
-SEV_INFO, SEV_WARN, SEV_CRIT = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING, mav.MAV_SEVERITY_CRITICAL
+SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
 
 
 def predicted_path_xy(route: Route, config: ControllerConfig,
@@ -196,16 +196,12 @@ class Fencing:
         if zone is not None and self.fence_breach is None:
             self.fence_breaches += 1
             self.fence_breach_ms = int(odom.time_boot_ms) & 0xFFFFFFFF
-            stops = self.drive.auto
             where = f"{zone} at ({odom.x_m:.2f}, {odom.y_m:.2f}) m"
             self.fence_breach = zone
-            self._stop(Event.FENCE_BREACH, where)
-            self._outbox += statustext(SEV_CRIT,
-                                       f"Fence breach: {where}" + (": HOLD" if stops else ""))
+            self._stop(Event.FENCE_BREACH, where + (": HOLD" if self.drive.auto else ""))
         elif zone is None and self.fence_breach is not None:
             self.fence_breach = None
             self._event(Event.FENCE_BACK)
-            self._outbox += statustext(SEV_INFO, "Fence: no breach now")
         elif zone is not None:
             self.fence_breach = zone  # another zone of the same breach
 

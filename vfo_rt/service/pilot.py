@@ -178,8 +178,10 @@ class Pilot(Fencing):
             self.last_u = (0.0, 0.0)
             self.vehicle.send(self.fw.setpoint(0.0, 0.0, odom.time_boot_ms))
             self._outbox += statustext(SEV_CRIT, f"Odometry lost (> {self._odom_tmo:g} s): stopped")
-        elif action in ("fence_breach", "fence_back"):
-            pass  # the fence job says it, naming the zone and the place
+        elif action == "fence_breach":
+            self._outbox += statustext(SEV_CRIT, f"Fence breach: {why}")  # zone, place, HOLD
+        elif action == "fence_back":
+            self._outbox += statustext(SEV_INFO, "Fence: no breach now")
         elif action == "odom_back":
             if ctl is not None:
                 ctl.resync()  # the rover may have moved and turned during the gap
