@@ -14,6 +14,7 @@ _COMMANDS = (
     "vfo_rt.cli.cmd_plot",  # plot
     "vfo_rt.cli.cmd_demo",  # demo
     "vfo_rt.cli.cmd_keygen",  # keygen
+    "vfo_rt.cli.cmd_evaluate",  # evaluate
 )
 
 

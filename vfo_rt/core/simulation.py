@@ -32,6 +32,9 @@ class SimResult:
     max_abs_u2_mps: float
     # Per step (when recorded): t, theta (unwrapped), x, y, u1, u2, segment, theta_a, ||e||, limit
     trace: dict[str, list[float]] = field(default_factory=dict)
+    # The pose's x, y at every step (record or record_path): the trace's x and y, alone.
+    path_x_m: list[float] = field(default_factory=list)
+    path_y_m: list[float] = field(default_factory=list)
 
 
 TRACE_KEYS = ("t", "theta", "x", "y", "u1", "u2", "segment", "theta_a", "e_norm", "limit")
@@ -47,11 +50,13 @@ def simulate(
     settle_s: float = 0.0,
     plant: Plant | None = None,
     sensor: OdometrySensor | None = None,
+    record_path: bool = False,
 ) -> SimResult:
     """Run the mission from start_pose (theta, x, y) until it completes (plus settle_s) or
     t_max_s. The plant (default: the ideal unicycle at start_pose; a given plant starts where
     it is) sees each command held for one period; the controller sees the true pose, or the
-    sensor's samples (noise, delay, drops) when one is given."""
+    sensor's samples (noise, delay, drops) when one is given. record_path keeps only the
+    path (x, y per step), for the metrics of many runs."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     ctl = VfoController(plan, config)
@@ -62,6 +67,9 @@ def simulate(
     period_ms = round(1000.0 * dt)
     u1 = u2 = 0.0
     trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS} if record else {}
+    path_x: list[float] = trace["x"] if record else []
+    path_y: list[float] = trace["y"] if record else []
+    keep_path = record_path and not record
     max_u1 = max_u2 = 0.0
     k = 0
     n_steps = int(math.ceil(t_max_s * rate_hz))
@@ -83,6 +91,9 @@ def simulate(
                 strict=True,
             ):
                 trace[key].append(v)
+        elif keep_path:
+            path_x.append(x)
+            path_y.append(y)
         a1, a2 = abs(u1), abs(u2)
         if a1 > max_u1:
             max_u1 = a1
@@ -111,4 +122,6 @@ def simulate(
         max_abs_u1_radps=max_u1,
         max_abs_u2_mps=max_u2,
         trace=trace,
+        path_x_m=path_x,
+        path_y_m=path_y,
     )
