@@ -24,7 +24,7 @@ from vfo_rt.cli.eval_plan import prepare_mission  # the one line the merge swaps
 from vfo_rt.cli.sim_plant import make_plant
 from vfo_rt.core.evaluation import run_metrics
 from vfo_rt.core.planner import VfoInputError
-from vfo_rt.core.simulation import simulate
+from vfo_rt.core.sim import simulate  # the compiled simulator when it is built
 from vfo_rt.mavlink.params import Value
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import RouteError

@@ -6,8 +6,9 @@ from __future__ import annotations
 import argparse
 import math
 
-from vfo_rt.core.plant import DiffDriveParams, DiffDrivePlant, IdealPlant, Plant
+from vfo_rt.core.plant import Plant
 from vfo_rt.core.sensor import OdometrySensor, SensorParams
+from vfo_rt.core.sim import DiffDriveParams, DiffDrivePlant, IdealPlant  # compiled when built
 
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:
