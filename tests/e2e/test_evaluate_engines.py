@@ -10,15 +10,13 @@ import sys
 
 import pytest
 
-from vfo_rt.cli.eval_jobs import Run, execute, run_seed
+from vfo_rt.cli.eval_jobs import Run, execute, plant_defaults, run_seed
 from vfo_rt.mavlink.params import PARAM_DEFS
 from vfo_rt.testing.mission_set import mission_set
 
 DEFAULTS = {d.name: d.default for d in PARAM_DEFS}
-PLANT = {"plant": "diffdrive", "plant_track_width": 0.5, "wheel_radius": 0.1,
-         "plant_wheel_max": 20.0, "wheel_tau": 0.05, "accel_max": None,
-         "wheel_saturation": "scale", "noise_pos": 0.005, "noise_yaw": 0.002, "odom_delay": 1,
-         "odom_drop": 0.05}
+PLANT = plant_defaults(plant="diffdrive", noise_pos=0.005, noise_yaw=0.002, odom_delay=1,
+                       odom_drop=0.05)
 
 
 def _small_set() -> tuple[list[Run], dict[str, list]]:
@@ -91,3 +89,13 @@ def test_a_missing_engine_is_a_clear_error() -> None:
     assert p.stdout.split() == ["2", "2"], p.stderr
     assert "--engine dask needs dask.distributed: pip install 'vfo-rt[dask]'" in p.stderr
     assert "--engine ray needs ray: pip install 'vfo-rt[ray]'" in p.stderr
+
+
+def test_the_throughput_benchmark_runs() -> None:
+    # Tiny sizes: the code paths of tools/bench_evaluate.py, not its figures.
+    p = subprocess.run([sys.executable, "-m", "tools.bench_evaluate", "--tiny", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    fig = json.loads(p.stdout)
+    assert fig["rows_equal"] is True and fig["cli_runs"] == 24 and fig["runs_small"] == 8
+    assert fig["jobs1_runs_per_s"] > 0 and fig["cli_wall_s"] > 0

@@ -11,7 +11,7 @@ import pytest
 
 from vfo_rt.cli import main
 from vfo_rt.cli.cmd_evaluate import UsageError, grid_points, parse_grid
-from vfo_rt.cli.eval_jobs import Run, execute, run_seed, start_pose
+from vfo_rt.cli.eval_jobs import Run, execute, plant_defaults, run_seed, start_pose
 from vfo_rt.cli.eval_plan import prepare_mission
 from vfo_rt.core.evaluation import path_length_m, polyline_deviation, run_metrics
 from vfo_rt.core.simulation import simulate
@@ -20,10 +20,7 @@ from vfo_rt.mission.files import builtin_mission, read_mission_file
 from vfo_rt.testing.mission_set import local_mission
 
 DEFAULTS = {d.name: d.default for d in PARAM_DEFS}
-PLANT = {"plant": "ideal", "plant_track_width": 0.5, "wheel_radius": 0.1,
-         "plant_wheel_max": 20.0, "wheel_tau": 0.05, "accel_max": None,
-         "wheel_saturation": "scale", "noise_pos": 0.0, "noise_yaw": 0.0, "odom_delay": 0,
-         "odom_drop": 0.0}
+PLANT = plant_defaults()
 
 
 # --- grid ------------------------------------------------------------------------------------

@@ -19,7 +19,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from vfo_rt.cli.eval_jobs import ENGINES, METRIC_KEYS, EngineMissing, Run, execute, run_seed
+from vfo_rt.cli.eval_jobs import (
+    ENGINES,
+    METRIC_KEYS,
+    PLANT_KEYS,
+    EngineMissing,
+    Run,
+    execute,
+    run_seed,
+)
 from vfo_rt.cli.sim_plant import add_plant_options
 from vfo_rt.mavlink.params import PAPER_PARAMS, PARAM_DEFS, ParamStore, Value
 from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
@@ -29,9 +37,6 @@ MISSION_SUFFIXES = (".waypoints", ".plan")
 ROWS_LIMIT = 50  # past this many runs, only the summary unless --rows
 # The paper's setting as parameter values (as `vfo-rt simulate --paper`): 100 Hz, tight yaw.
 PAPER_VALUES: dict[str, Value] = {**PAPER_PARAMS, "VFO_RATE_HZ": 100, "VFO_YAW_TOL": 1e-3}
-PLANT_KEYS = ("plant", "plant_track_width", "wheel_radius", "plant_wheel_max", "wheel_tau",
-              "accel_max", "wheel_saturation", "noise_pos", "noise_yaw", "odom_delay",
-              "odom_drop")
 
 
 class UsageError(ValueError):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from vfo_rt.cli.eval_plan import prepare_mission  # the one line the merge swaps
-from vfo_rt.cli.sim_plant import make_plant
+from vfo_rt.cli.sim_plant import add_plant_options, make_plant
 from vfo_rt.core.evaluation import run_metrics
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.sim import simulate  # the compiled simulator when it is built
@@ -36,6 +36,20 @@ METRIC_KEYS = (
     "max_dev_segment", "max_abs_u1_radps", "max_abs_u2_mps", "final_position_error_m",
     "final_orientation_error_rad",
 )  # fmt: skip
+
+
+# The plant options of `vfo-rt simulate` (sim_plant) a run takes; its seed comes from the run.
+PLANT_KEYS = ("plant", "plant_track_width", "wheel_radius", "plant_wheel_max", "wheel_tau",
+              "accel_max", "wheel_saturation", "noise_pos", "noise_yaw", "odom_delay",
+              "odom_drop")
+
+
+def plant_defaults(**changes: Any) -> dict[str, Any]:
+    """The plant options' defaults (the ideal unicycle, a perfect sensor), with `changes`."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_plant_options(p)
+    ns = p.parse_args([])
+    return {**{k: getattr(ns, k) for k in PLANT_KEYS}, **changes}
 
 
 @dataclass(frozen=True, slots=True)
