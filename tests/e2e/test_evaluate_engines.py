@@ -68,6 +68,28 @@ def test_dask_local_cluster_gives_the_rows_of_local() -> None:
     assert _exact(dask) == _exact(local)
 
 
+def test_an_existing_dask_scheduler_through_the_cli(tmp_path) -> None:
+    if importlib.util.find_spec("distributed") is None:
+        pytest.skip("dask.distributed is not installed (pip install 'vfo-rt[dask]')")
+    from dask.distributed import LocalCluster
+
+    argv = ["simA", "simB", "--mission-set", "1:4", "--grid", "VFO_ETA=2,3.5",
+            "--no-progress"]
+    local = tmp_path / "local.csv"
+    p = subprocess.run([sys.executable, "-m", "vfo_rt.cli", "evaluate", *argv, "--jobs", "1",
+                        "--csv", str(local)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        out = tmp_path / "dask.csv"
+        p = subprocess.run([sys.executable, "-m", "vfo_rt.cli", "evaluate", *argv, "--engine",
+                            "dask", "--scheduler", cluster.scheduler_address, "--csv", str(out)],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+    assert out.read_text() == local.read_text()
+    assert len(local.read_text().splitlines()) == 1 + 2 * 7  # 2 built-ins + the set of 5, x 2 etas
+
+
 def test_ray_gives_the_rows_of_local() -> None:
     if importlib.util.find_spec("ray") is None:
         pytest.skip("ray is not installed (heavy: pip install 'vfo-rt[ray]' to test it)")
