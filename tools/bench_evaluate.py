@@ -1,7 +1,7 @@
 """Throughput of `vfo-rt evaluate`: mission runs per second with 1 and 2 worker processes, and
 the wall time of 10^4 runs through the command line (a benchmark, not a test; <= 2 minutes).
 
-    python -m tools.bench_evaluate [--small 240] [--big 10000] [--tiny]
+    python -m tools.bench_evaluate [--small 480] [--big 10000] [--tiny]
 
 The runs: the seeded mission set (simA, simB, 20 random missions, a square, a zig-zag) x
 VFO_ETA values, at the service's defaults. --jobs 2 must return the rows of --jobs 1 (checked
@@ -75,7 +75,7 @@ def _cli_wall(n_runs: int) -> tuple[float, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--small", type=int, default=240, help="runs of the 1- and 2-worker rates")
+    ap.add_argument("--small", type=int, default=480, help="runs of the 1- and 2-worker rates")
     ap.add_argument("--big", type=int, default=10_000, help="runs of the command-line figure")
     ap.add_argument("--tiny", action="store_true", help="a few runs: checks the code paths")
     ap.add_argument("--json", action="store_true")

@@ -123,9 +123,10 @@ def run_batch(batch: Batch) -> list[tuple[int, dict[str, Any]]]:
 def make_batches(runs: Sequence[Run], missions: Mapping[str, Sequence[MissionItem]],
                  base_values: Mapping[str, Value], plant_opts: Mapping[str, Any],
                  t_max_s: float, workers: int, size: int | None = None) -> list[Batch]:
-    # About 4 batches per worker (load balance) and at most 64 runs each (progress).
+    # About 16 batches per worker (runs differ in length: the last batches must be short for
+    # the workers to finish together) and at most 64 runs each (the progress bar moves).
     if size is None:
-        size = max(1, min(64, math.ceil(len(runs) / (4 * max(workers, 1)))))
+        size = max(1, min(64, math.ceil(len(runs) / (16 * max(workers, 1)))))
     out = []
     for k in range(0, len(runs), size):
         chunk = tuple(runs[k:k + size])
