@@ -157,6 +157,7 @@ def test_csv_has_one_row_per_run(tmp_path, capsys: pytest.CaptureFixture[str]) -
     assert [(r["mission"], float(r["VFO_ETA"])) for r in rows] == [
         ("simA", 2.0), ("simA", 3.5), ("simB", 2.0), ("simB", 3.5)]
     assert all(r["complete"] == "True" and r["error"] == "" for r in rows)
+    assert int(rows[1]["seed"]) == run_seed(0, "simA", (("VFO_ETA", 3.5),))  # --seed 0
     # the exact numbers of a direct run (repr: nothing lost on the way to the file)
     items = read_mission_file(builtin_mission("simB"))
     direct = execute([Run(0, "simB", (("VFO_ETA", 3.5),), 0)], {"simB": items}, DEFAULTS,

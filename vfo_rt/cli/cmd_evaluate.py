@@ -191,14 +191,15 @@ RUN_COLS = (("complete", "done"), ("all_within_eps", "in_eps"), ("duration_s", "
             ("path_length_m", "path_m"), ("path_ratio", "ratio"), ("max_dev_m", "max_dev_m"),
             ("max_abs_u1_radps", "max_u1"), ("max_abs_u2_mps", "max_u2"),
             ("final_position_error_m", "pos_err_m"), ("final_orientation_error_rad", "yaw_err"))
-SUMMARY_COLS = (("runs", "runs"), ("completed", "done"), ("within_eps", "in_eps"),
+SUMMARY_COLS = (("runs", "runs"), ("refused", "refused"), ("completed", "done"),
+                ("within_eps", "in_eps"),
                 ("mean_duration_s", "time_mean"), ("max_duration_s", "time_max"),
                 ("mean_path_ratio", "ratio_mean"), ("max_path_ratio", "ratio_max"),
                 ("mean_max_dev_m", "dev_mean_m"), ("max_max_dev_m", "dev_max_m"))
 
 
 def write_csv(path: str, rows: Sequence[dict[str, Any]], grid_names: Sequence[str]) -> None:
-    fields = ["mission", *grid_names, "error", *METRIC_KEYS]
+    fields = ["mission", *grid_names, "seed", "error", *METRIC_KEYS]
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
@@ -248,7 +249,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(_table(rows, [("mission", "mission"), *key_cols, *RUN_COLS]))
         for r in rows:
             if r["error"]:
-                print(f"{r['mission']}: {r['error']}")
+                where = " ".join([r["mission"], *(f"{n}={r[n]:g}" for n in names)])
+                print(f"{where}: {r['error']}")
         print()
     print(f"summary over {len(missions)} missions x {len(points)} grid points = {len(rows)} runs")
     print(_table(summary, [*key_cols, *SUMMARY_COLS]))

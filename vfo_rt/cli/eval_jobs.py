@@ -116,7 +116,7 @@ def run_batch(batch: Batch) -> list[tuple[int, dict[str, Any]]]:
     for r in batch.runs:
         values = {**batch.base_values, **dict(r.grid)}
         row = run_one(batch.missions[r.mission], values, batch.plant_opts, r.seed, batch.t_max_s)
-        out.append((r.index, {"mission": r.mission, **dict(r.grid), **row}))
+        out.append((r.index, {"mission": r.mission, **dict(r.grid), "seed": r.seed, **row}))
     return out
 
 
