@@ -201,3 +201,15 @@ def test_cli_errors_before_anything_runs(argv: list[str], words: str, tmp_path,
     err = capsys.readouterr()
     assert words in err.err and err.out == ""
     assert not out.exists()
+
+
+def test_paper_values_drive_as_simulate_paper(capsys: pytest.CaptureFixture[str]) -> None:
+    # `evaluate --paper` and `simulate` (the paper's setting for simA) are the same run.
+    assert main(["simulate", "simA", "--json"]) == 0
+    sim = json.loads(capsys.readouterr().out)
+    assert main(["evaluate", "simA", "--paper", "--jobs", "1", "--no-progress", "--json"]) == 0
+    run = json.loads(capsys.readouterr().out)["runs"][0]
+    assert run["duration_s"] == sim["mission_time_s"] == pytest.approx(39.44, abs=0.01)
+    for key in ("end_time_s", "max_abs_u1_radps", "max_abs_u2_mps", "final_position_error_m",
+                "final_orientation_error_rad"):
+        assert run[key] == sim[key], key
