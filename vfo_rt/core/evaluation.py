@@ -36,32 +36,45 @@ class RunMetrics:
 
 
 def polyline_deviation(
-    xs_m: Sequence[float], ys_m: Sequence[float], poly_x_m: Sequence[float],
-    poly_y_m: Sequence[float],
+    xs_m: Sequence[float] | np.ndarray, ys_m: Sequence[float] | np.ndarray,
+    poly_x_m: Sequence[float], poly_y_m: Sequence[float],
 ) -> tuple[float, int]:
     """(largest distance of a path point from the polyline, index of that point): each
     point's distance is the smallest over the polyline's segments."""
-    px = np.asarray(xs_m, dtype=np.float64)[:, None]
-    py = np.asarray(ys_m, dtype=np.float64)[:, None]
-    if px.shape[0] == 0:
+    x = np.asarray(xs_m, dtype=np.float64)
+    y = np.asarray(ys_m, dtype=np.float64)
+    if x.shape[0] == 0:
         return 0.0, 0
-    ax = np.asarray(poly_x_m, dtype=np.float64)
-    ay = np.asarray(poly_y_m, dtype=np.float64)
-    if ax.shape[0] == 1:  # a single point: the distance to it
-        d = np.hypot(px[:, 0] - ax[0], py[:, 0] - ay[0])
-    else:
-        x0, y0 = ax[:-1][None, :], ay[:-1][None, :]
-        dx, dy = (ax[1:] - ax[:-1])[None, :], (ay[1:] - ay[:-1])[None, :]
+    # One segment at a time over the whole path, in place: a points x segments array would
+    # be several times slower (its temporaries leave the cache).
+    best = np.full(x.shape, np.inf)
+    ex, ey, t = np.empty_like(x), np.empty_like(x), np.empty_like(x)
+    vx = [float(v) for v in poly_x_m]
+    vy = [float(v) for v in poly_y_m]
+    if len(vx) == 1:  # a single point: a segment of length 0
+        vx, vy = vx * 2, vy * 2
+    for k in range(len(vx) - 1):
+        x0, y0, x1, y1 = vx[k], vy[k], vx[k + 1], vy[k + 1]
+        dx, dy = x1 - x0, y1 - y0
         ll = dx * dx + dy * dy
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = ((px - x0) * dx + (py - y0) * dy) / ll
-        t = np.where(ll > 0.0, np.clip(t, 0.0, 1.0), 0.0)  # a zero-length segment is its point
-        d = np.hypot(px - (x0 + t * dx), py - (y0 + t * dy)).min(axis=1)
-    i = int(np.argmax(d))
-    return float(d[i]), i
+        np.subtract(x, x0, out=ex)
+        np.subtract(y, y0, out=ey)
+        if ll > 0.0:  # else a point: the distance to it
+            np.multiply(ex, dx, out=t)
+            t += ey * dy
+            t /= ll
+            np.clip(t, 0.0, 1.0, out=t)
+            ex -= t * dx
+            ey -= t * dy
+        np.multiply(ex, ex, out=ex)
+        ex += ey * ey
+        np.minimum(best, ex, out=best)
+    i = int(np.argmax(best))
+    return math.sqrt(float(best[i])), i
 
 
-def path_length_m(xs_m: Sequence[float], ys_m: Sequence[float]) -> float:
+def path_length_m(xs_m: Sequence[float] | np.ndarray, ys_m: Sequence[float] | np.ndarray
+                  ) -> float:
     x = np.asarray(xs_m, dtype=np.float64)
     y = np.asarray(ys_m, dtype=np.float64)
     return float(np.hypot(np.diff(x), np.diff(y)).sum())
@@ -70,9 +83,10 @@ def path_length_m(xs_m: Sequence[float], ys_m: Sequence[float]) -> float:
 def run_metrics(plan: Plan, start_xy_m: tuple[float, float], res: SimResult) -> RunMetrics:
     """Metrics of a run recorded with `simulate(..., record_path=True)`."""
     xs, ys = res.path_x_m, res.path_y_m
+    x, y = np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64)  # once
     poly_x = [start_xy_m[0], *(w.x_m for w in plan.waypoints)]
     poly_y = [start_xy_m[1], *(w.y_m for w in plan.waypoints)]
-    dev, k = polyline_deviation(xs, ys, poly_x, poly_y)
+    dev, k = polyline_deviation(x, y, poly_x, poly_y)
     t_dev = k / res.rate_hz
     # The segment driven at t: one past the way-points passed before t.
     pass_times = [p[2] for p in res.passed]
@@ -85,7 +99,7 @@ def run_metrics(plan: Plan, start_xy_m: tuple[float, float], res: SimResult) -> 
         all_within_eps=within,
         duration_s=res.mission_time_s,
         end_time_s=res.end_time_s,
-        path_length_m=path_length_m(xs, ys),
+        path_length_m=path_length_m(x, y),
         polyline_length_m=path_length_m(poly_x, poly_y),
         max_dev_m=dev,
         max_dev_xy_m=(xs[k], ys[k]) if xs else (math.nan, math.nan),
