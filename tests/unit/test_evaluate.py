@@ -193,11 +193,12 @@ def test_a_directory_of_missions(tmp_path, capsys: pytest.CaptureFixture[str]) -
     ([], "no missions"),
     (["no_such_mission"], "no such file and no built-in mission"),
     (["simA", "--jobs", "0"], "--jobs must be >= 1"),
+    (["simA", "--csv", "/no/such/dir/x.csv"], "--csv /no/such/dir/x.csv: no such directory"),
 ])  # fmt: skip
 def test_cli_errors_before_anything_runs(argv: list[str], words: str, tmp_path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "x.csv"
-    assert main(["evaluate", *argv, "--no-progress", "--csv", str(out)]) == 2
+    assert main(["evaluate", "--no-progress", "--csv", str(out), *argv]) == 2
     err = capsys.readouterr()
     assert words in err.err and err.out == ""
     assert not out.exists()

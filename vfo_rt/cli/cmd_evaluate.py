@@ -217,6 +217,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
         if not (math.isfinite(args.t_max) and args.t_max > 0):
             raise UsageError(f"--t-max must be > 0, got {args.t_max}")
+        if args.csv and not Path(args.csv).resolve().parent.is_dir():
+            raise UsageError(f"--csv {args.csv}: no such directory")
         grid = parse_grid(args.grid)
         base: dict[str, Value] = {d.name: d.default for d in PARAM_DEFS}
         if args.paper:
