@@ -66,9 +66,10 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
                           prefix=prof("sim.prof"))
     svc, gport = start_service(procs, port, "--clock", "vehicle", "--rate-hz", f"{RATE_HZ:g}",
                                "--no-state", *pin, prefix=prof("svc.prof"))
-    # no heartbeats, as before: the flight's timing is the service's and the sim's alone; a
-    # 10 ms poll, since the wall time is taken when a STATUSTEXT arrives
-    gcs = GroundStation(gport, heartbeat_period_s=None, poll_s=0.01)
+    # The service answers only ground stations it has heard from, so this one beats at 1 Hz as
+    # `vfo-rt demo` does (a message a second, nothing beside a flight's 2000 steps); a 10 ms
+    # poll, since the wall time is taken when a STATUSTEXT arrives
+    gcs = GroundStation(gport, heartbeat_period_s=1.0, poll_s=0.01)
     try:
         gcs.wait_heartbeat(20.0)
         gcs.ensure_param("VFO_PROFILE", 0)  # the paper's speed profile (45), as simulate() uses

@@ -28,6 +28,7 @@ from vfo_rt.mavlink import modes
 from vfo_rt.testing import Harness
 
 RATES = (50.0, 100.0, 200.0, 500.0)
+IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS
 
 
 @dataclass
@@ -108,9 +109,15 @@ def _rig(procs: Harness, rate_hz: float, state_dir: Path, wall: Any = None,
             svc.close()
             raise RuntimeError("no odometry from vfo-sim")
         _run_for(svc, 0.1)
+    # arming answers IN_PROGRESS until the autopilot reports armed + GUIDED (vfo-sim at once)
     res, why = svc.arm(False)
-    if res != 0:
-        raise RuntimeError(f"arm refused: {why}")
+    while res == IN_PROGRESS and not svc.armed:
+        if time.monotonic() > deadline:
+            svc.close()
+            raise RuntimeError("the firmware did not arm")
+        _run_for(svc, 0.1)
+    if res not in (0, IN_PROGRESS):
+        raise RuntimeError(f"arm refused ({res}): {why}")
     res, why = svc.set_mode(modes.AUTO)
     if res != 0:
         raise RuntimeError(f"AUTO refused: {why}")
