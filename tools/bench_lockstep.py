@@ -149,26 +149,55 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
     """Headline: both processes on one CPU, as `vfo-rt demo --lockstep` runs them; what-if: the
     OS placing them (flights alternate, so both see the same machine)."""
     from tools.bench_control import sima_sim_speed
+    from tools.bench_floor import exchange
+    from vfo_rt.io import affinity
     from vfo_rt.io.affinity import lockstep_cpu
 
     runs = 1 if cfg.quick else 3
+    n_x = 2000 if cfg.tiny else (5000 if cfg.quick else 20000)
     cpu = lockstep_cpu()
+    one = ("-", "-") if cpu is None else (str(cpu), str(cpu))
+    two = sorted(affinity.allowed_cpus() or ())[-2:]
     pinned: list[dict[str, float]] = []
     free: list[dict[str, float]] = []
-    for _ in range(runs):
+    floor: list[dict[str, float]] = []
+    floor2: list[dict[str, float]] = []
+    for _ in range(runs):  # interleaved, so the floor and the flights see the same machine
+        floor.append(exchange(n_x, cpus=one))
         with processes() as procs:
             pinned.append(fly_sima(procs, cpu=cpu))
         if cpu is not None:
             with processes() as procs:
                 free.append(fly_sima(procs))
+        if len(two) == 2:
+            floor2.append(exchange(n_x, cpus=(str(two[0]), str(two[1]))))
     speed = median([f["speed"] for f in pinned])
     base = median([sima_sim_speed(RATE_HZ)[0] for _ in range(3)])
+    fl = sorted(floor, key=lambda f: f["per_s"])[len(floor) // 2]
+    fl_x = fl["per_s"] / RATE_HZ
     where = "one CPU, as vfo-rt demo" if cpu is not None else "one CPU here"
-    res = Result([Row(f"lockstep SimA 50 Hz via vfo-sim + vfo-rt ({where}), sim s per wall s",
-                      speed, "x", base, "in-process simulate()", at_least(50.0, ">= 50x"))])
+    res = Result([
+        Row("floor: bare pymavlink ODOMETRY -> SET_POSITION_TARGET_LOCAL_NED exchange, two "
+            "processes on one CPU, exchanges/s", fl["per_s"], "/s"),
+        Row("floor: the same exchange as x real time at 50 Hz", fl_x, "x"),
+        Row(f"lockstep SimA 50 Hz via vfo-sim + vfo-rt ({where}), sim s per wall s",
+            speed, "x", base, "in-process simulate()", at_least(50.0, ">= 50x")),
+        Row("lockstep / floor (same CPU placement, same run)", speed / fl_x, "%",
+            target=at_least(0.6, ">= 60 %"), scale=100.0),
+    ])
     if free:
         res.rows.append(Row("what-if: lockstep with the OS placing the two processes",
                             median([f["speed"] for f in free]), "x", speed, "on one CPU"))
+    if floor2:
+        f2 = sorted(floor2, key=lambda f: f["per_s"])[len(floor2) // 2]
+        res.rows.append(Row(f"what-if: floor across two CPUs ({two[0]} and {two[1]}), x real "
+                            "time at 50 Hz", f2["per_s"] / RATE_HZ, "x", fl_x, "one CPU"))
+    res.notes.append(
+        f"floor (tools.bench_floor, {n_x} exchanges after 500 warm-up, median of {len(floor)}: "
+        + ", ".join(f"{f['per_s']:.0f}/s" for f in floor) + f"): {fl['wall_us']:.1f} us wall "
+        f"per exchange; CPU per exchange: ODOMETRY side {fl['a_cpu_us']:.1f} us, answering "
+        f"side {fl['b_cpu_us']:.1f} us" + ("; across two CPUs " + ", ".join(
+            f"{f['per_s']:.0f}/s" for f in floor2) if floor2 else ""))
     res.notes.append(_flight_note(f"lockstep on CPU {cpu}" if cpu is not None else "lockstep",
                                   pinned))
     if free:
