@@ -24,6 +24,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from vfo_rt.io import fast_decode
 from vfo_rt.mavlink import signing as _signing
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -280,7 +281,7 @@ class Link:
         """Parse received bytes with `mav`, appending valid messages (tagged `_link_peer`)."""
         self.stats.rx_bytes += len(data)
         errors = mav.total_receive_errors
-        msgs = mav.parse_buffer(data)
+        msgs = fast_decode.parse_buffer(mav, data)  # pymavlink's, hot frames decoded leaner
         if msgs:
             for m in msgs:
                 if isinstance(m, mavlink.MAVLink_bad_data):
