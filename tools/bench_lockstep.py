@@ -52,14 +52,16 @@ def _ctx_switches(pid: int) -> int:
     return n
 
 
-def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = None
-             ) -> dict[str, float]:
+def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = None,
+             tool: str = "tools.bench_profile") -> dict[str, float]:
     """One lockstep SimA flight; returns speed and per-process CPU. cpu: run both processes
-    there (--cpus), as `vfo-rt demo --lockstep` does."""
+    there (--cpus), as `vfo-rt demo --lockstep` does. profile_dir: both run under `tool`
+    (tools.bench_profile: cProfile; tools.bench_split: thread_time per phase), which writes
+    sim.prof and svc.prof there."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
     def prof(name: str) -> list[str]:
-        return ["-m", "tools.bench_profile", str(profile_dir / name)] if profile_dir else []
+        return ["-m", tool, str(profile_dir / name)] if profile_dir else []
 
     pin = [] if cpu is None else [f"--cpus={cpu}"]
     sim, port = start_sim(procs, "--lockstep", f"--odom-rate={RATE_HZ:g}", *pin,

@@ -34,6 +34,7 @@ from tools.bench_common import (
     Row,
     Target,
     at_most,
+    median,
     processes,
 )
 from tools.bench_loop_probes import (
@@ -61,6 +62,12 @@ def _seconds(cfg: BenchConfig) -> float:
     return 1.0 if cfg.tiny else (3.0 if cfg.quick else 30.0)
 
 
+def _side_seconds(cfg: BenchConfig) -> float:
+    """The runs without a target (other rates, naive, what-ifs): shorter, so a full run stays
+    within 10 minutes."""
+    return 1.0 if cfg.tiny else (3.0 if cfg.quick else 10.0)
+
+
 def bench_loop(cfg: BenchConfig) -> Result:
     res = Result()
     secs = _seconds(cfg)
@@ -69,9 +76,12 @@ def bench_loop(cfg: BenchConfig) -> Result:
     for rate in rates:
         # The targeted rate: the median of 3 runs (as the targets are stated); others: one run
         n_runs = 3 if rate == 100.0 and not (cfg.tiny or cfg.quick) else 1
-        runs = [_service_run(rate, secs) for _ in range(n_runs)]
+        # at 100 Hz each run has the bare clock loop beside it (the tail's yardstick)
+        side = secs if rate == 100.0 else _side_seconds(cfg)
+        runs = [_service_run(rate, side, floor=rate == 100.0 and not cfg.tiny)
+                for _ in range(n_runs)]
         svc = median_run(runs)
-        nai = _naive_run(rate, secs)
+        nai = _naive_run(rate, _side_seconds(cfg))
         if rate == 100.0:
             svc100 = svc
         hz = f"loop {rate:g} Hz"
@@ -87,13 +97,37 @@ def bench_loop(cfg: BenchConfig) -> Result:
             Row(f"{hz} period error p99", svc.err_p99_s, "ms", nai.err_p99_s, "naive",
                 better if tgt else None, scale=1e3),
             Row(f"{hz} period error p99.9", svc.err_p999_s, "ms", nai.err_p999_s, "naive",
-                t(1.0, "<= 1 ms"), scale=1e3),
+                scale=1e3),
             Row(f"{hz} period error max", svc.err_max_s, "ms", nai.err_max_s, "naive", scale=1e3),
             Row(f"{hz} overruns", svc.overruns, "", nai.overruns, "naive: lost periods",
                 at_most(0, "0") if tgt else None),
             Row(f"{hz} CPU share of one core", svc.cpu_share, "%", nai.cpu_share, "naive",
-                at_most(0.05, "<= 5 %") if tgt else None, scale=100.0),
+                at_most(0.03, "<= 3 %") if tgt else None, scale=100.0),
         ]
+        if tgt and all(r.floor is not None for r in runs):
+            ratios = [r.err_p999_s / r.floor.err_p999_s for r in runs  # type: ignore[union-attr]
+                      if r.floor.err_p999_s > 0]  # type: ignore[union-attr]
+            bare = median_run([r.floor for r in runs if r.floor is not None])
+            res.rows += [
+                Row(f"{hz} period error p99.9 vs the bare clock loop beside it (median of "
+                    f"{len(runs)} runs' ratios)", median(ratios) if ratios else math.nan, "x",
+                    bare.err_p999_s * 1e3, "bare loop p99.9, ms", at_most(1.5, "<= 1.5x")),
+                Row("floor: bare clock loop 100 Hz period error p99 (beside the service)",
+                    bare.err_p99_s, "ms", svc.err_p99_s, "service", scale=1e3),
+                Row("floor: bare clock loop 100 Hz period error p99.9 (beside the service)",
+                    bare.err_p999_s, "ms", svc.err_p999_s, "service", scale=1e3),
+                Row("floor: service overruns during a stall the bare loop saw too",
+                    sum(coinciding(r.late, r.floor.late, 0.01)  # type: ignore[union-attr]
+                        for r in runs), "", svc.overruns, "all its overruns"),
+            ]
+            res.notes.append(
+                f"{hz} beside the bare clock loop (tools.bench_loop.bare_clock_run: "
+                "WallClock.sleep_until alone, no work, another process), per run: service "
+                "p99.9 / bare p99.9 ms: " + "; ".join(
+                    f"{r.err_p999_s * 1e3:.3f} / {r.floor.err_p999_s * 1e3:.3f}"  # type: ignore[union-attr]
+                    for r in runs) + "; bare loop stalls >= "
+                f"{STALL_S * 1e3:g} ms: " + _late([e for r in runs for e in r.floor.late])  # type: ignore[union-attr]
+                + f"; bare loop CPU {bare.cpu_share * 100:.2f} %")
         if n_runs > 1:
             res.notes.append(
                 f"{hz}: median of {n_runs} runs of {secs:g} s, overruns summed over them; per run "
@@ -111,33 +145,8 @@ def bench_loop(cfg: BenchConfig) -> Result:
             f"steal during the run {svc100.steal_s * 1e3:.0f} ms (all CPUs)")
     if not cfg.tiny:
         assert svc100 is not None
-        # A second 100 Hz run with the bare clock loop beside it in another process: the
-        # platform's floor, and whether an overrun was the machine's (both stalled at once).
-        # Not the run above: a third process waking at the same rate competes for the two
-        # CPUs at the same instants and adds its own tail.
-        beside = _service_run(100.0, secs, floor=True)
-        assert beside.floor is not None
-        floor = beside.floor
-        res.rows += [
-            Row("floor: bare clock loop 100 Hz period error p99", floor.err_p99_s, "ms",
-                beside.err_p99_s, "service beside it", scale=1e3),
-            Row("floor: bare clock loop 100 Hz period error p99.9", floor.err_p999_s, "ms",
-                beside.err_p999_s, "service beside it", scale=1e3),
-            Row("floor: service overruns during a stall the bare loop saw too",
-                coinciding(beside.late, floor.late, 0.01), "", beside.overruns,
-                "all its overruns"),
-        ]
-        res.notes.append(
-            f"service beside the bare loop at 100 Hz: overruns {_late(beside.late)}; bare loop "
-            f"stalls >= {STALL_S * 1e3:g} ms: {_late(floor.late)}; steal "
-            f"{beside.steal_s * 1e3:.0f} ms")
-        res.notes.append(
-            f"floor (tools.bench_loop.bare_clock_run: WallClock.sleep_until alone, no work, in "
-            f"another process during the 100 Hz service run) at 100 Hz: err p99 "
-            f"{floor.err_p99_s * 1e3:.3f} ms p99.9 {floor.err_p999_s * 1e3:.3f} ms max "
-            f"{floor.err_max_s * 1e3:.3f} ms, CPU {floor.cpu_share * 100:.2f} %")
         if can_realtime():
-            rt = _service_run(100.0, secs, fifo=True)
+            rt = _service_run(100.0, _side_seconds(cfg), fifo=True)
             res.rows += [
                 Row("what-if: loop 100 Hz period error p99, SCHED_FIFO", rt.err_p99_s, "ms",
                     svc100.err_p99_s, "as is", scale=1e3),
@@ -151,11 +160,11 @@ def bench_loop(cfg: BenchConfig) -> Result:
         else:
             res.notes.append("what-if SCHED_FIFO skipped: no permission to set it")
         if len(affinity.allowed_cpus() or ()) > 1:
-            n_iso = 3 if not cfg.quick else 1
+            n_iso = 1
             for placement, label, text in (
                     ("own", "own CPU (--cpus)", "service on its own CPU, vfo-sim on the other"),
                     ("shared", "one CPU with the simulator", "service and vfo-sim on one CPU")):
-                iso = median_run([_service_run(100.0, secs, placement=placement)
+                iso = median_run([_service_run(100.0, _side_seconds(cfg), placement=placement)
                                   for _ in range(n_iso)])
                 res.rows += [
                     Row(f"what-if: loop 100 Hz period error p99, {label}", iso.err_p99_s, "ms",
@@ -171,6 +180,13 @@ def bench_loop(cfg: BenchConfig) -> Result:
         for k, v in hot_path().items():
             res.rows.append(Row(f"hot path per tick: {k}", v, "us CPU"))
         jobs, prof = breakdown(100.0, 2.0 if cfg.quick else 5.0)
+        beyond = "control job beyond the controller step and the setpoint's build/encode/send"
+        res.rows += [
+            Row("loop 100 Hz CPU per tick (thread_time split run)", jobs["all"], "us"),
+            Row("loop 100 Hz control job, CPU per tick", jobs["tick: job control"], "us"),
+            Row(f"loop 100 Hz {beyond}", jobs[beyond], "us",
+                target=at_most(20.0, "<= 20 us")),
+        ]
         parts = ", ".join(f"{k} {v:.1f}" for k, v in jobs.items() if v >= 0.05)
         res.notes.append(f"loop 100 Hz CPU per tick, us (thread_time around each part): {parts}")
         res.notes.append(f"loop 100 Hz per tick, CPU (cProfile, inflated ~3x): {prof}")

@@ -70,6 +70,12 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
                 return wrapper
 
             svc.read_links = timed("read_links (poll, decode, dispatch)", svc.read_links, "both")
+            # inside the control job: the controller step, and building + sending the setpoint
+            svc.fw.setpoint = timed("control job: build setpoint", svc.fw.setpoint)
+            svc.vehicle.send = timed("control job: encode + send setpoint", svc.vehicle.send)
+            real_ctl = svc.ctl
+            svc.ctl = _TimedController(real_ctl, timed("control job: controller step",
+                                                       real_ctl.step))
             for e in svc.sched.entries:
                 e.fn = timed(f"tick: job {e.task.name}", e.fn)
             svc.tick = tick_fn(svc.tick)
@@ -86,7 +92,12 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
                 total - acc["tick total"] - sum(v for k, v in acc.items()
                                                 if k.startswith("between ticks"))) / n * 1e6
             out["all"] = total / n * 1e6
+            inner = sum(v for k, v in out.items() if k.startswith("control job: "))
+            out["control job beyond the controller step and the setpoint's build/encode/send"
+                ] = out["tick: job control"] - inner
             del svc.read_links, svc.tick, svc.wall.wait_readable, svc.wall.sleep_until
+            del svc.fw.setpoint, svc.vehicle.send
+            svc.ctl = real_ctl
             prof = cProfile.Profile(time.process_time)
             prof.enable()
             svc.run(None, max_ticks=svc.counters.ticks + n)
@@ -96,6 +107,18 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
             svc.close()
             sink.close()
     return out, text
+
+
+class _TimedController:
+    """The service's controller with its step timed (a compiled controller takes no new
+    attributes, so it is wrapped rather than patched)."""
+
+    def __init__(self, ctl: Any, step: Any) -> None:
+        self._ctl = ctl
+        self.step = step
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ctl, name)
 
 
 def hot_path(repeats: int = 7, n: int = 2000) -> dict[str, float]:
