@@ -80,7 +80,7 @@ def parse_buffer(parser: Any, data: Any) -> list[Any] | None:
     """mav.MAVLink.parse_buffer(data) for `parser`, with the hot frames at the front of `data`
     decoded here. Same return: the messages (None when there are none)."""
     if not usable(parser):
-        return parser.parse_buffer(data)
+        return _pymavlink(parser, data)
     out: list[Any] = []
     pos, n = 0, len(data)
     layouts, header, crc16 = _LAYOUTS, _HEADER, _crc16
@@ -119,4 +119,9 @@ def parse_buffer(parser: Any, data: Any) -> list[Any] | None:
             if rest:
                 out += rest
         return out
-    return parser.parse_buffer(data)
+    return _pymavlink(parser, data)
+
+
+def _pymavlink(parser: Any, data: Any) -> list[Any] | None:
+    msgs: list[Any] | None = parser.parse_buffer(data)
+    return msgs
