@@ -24,7 +24,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from vfo_rt.io import fast_decode
+from vfo_rt.io import fast_decode, fast_encode
 from vfo_rt.mavlink import signing as _signing
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -226,7 +226,9 @@ class Link:
         self._last_tx_ok = False
         self._to = to
         try:
-            self.mav.send(msg)  # packs, then calls _MavWriter.write -> send_bytes
+            # packs, then calls _MavWriter.write -> send_bytes (the hot messages packed leaner)
+            if not fast_encode.send(self.mav, msg):
+                self.mav.send(msg)
         finally:
             self._to = None
         return self._last_tx_ok
