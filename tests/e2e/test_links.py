@@ -108,6 +108,22 @@ def test_udpin_forgets_silent_peers(opened) -> None:
     assert not server.send(heartbeat(server.mav))
 
 
+def test_udp_poll_told_not_readable_skips_the_read_until_the_sweep_is_due(opened) -> None:
+    server = opened("udpin:127.0.0.1:0")
+    g = opened(f"udpout:127.0.0.1:{server.local_address[1]}", GCS)
+    g.send(heartbeat(g.mav, custom_mode=1))
+    assert modes(collect(server, 1)) == [1]  # a peer, and the first sweep set for 1 s on
+    g.send(heartbeat(g.mav, custom_mode=2))
+    time.sleep(0.05)  # the datagram is in the socket
+    t = time.monotonic()
+    assert server.poll(t, readable=False) == []  # told "nothing readable": no read
+    assert modes(server.poll(t)) == [2]  # still there, read as usual
+    g.send(heartbeat(g.mav, custom_mode=3))
+    time.sleep(0.05)
+    # the peer sweep is due: the link polls (and reads) whatever it was told
+    assert modes(server.poll(t + 2.0, readable=False)) == [3]
+
+
 def test_on_connect_and_mav_send_helpers(opened) -> None:
     server = opened("udpin:127.0.0.1:0")
     calls: list[str] = []

@@ -198,15 +198,18 @@ class Link:
         self.signing = signing
         self.mav.signing = signing if signing is not None else mavlink.MAVLinkSigning()
 
-    def poll(self, now_s: float, max_bytes: int = RX_CHUNK) -> list[MAVLinkMessage]:
+    def poll(self, now_s: float, max_bytes: int = RX_CHUNK, readable: bool = True
+             ) -> list[MAVLinkMessage]:
         """Read and parse what has arrived (about max_bytes at most) and drive reconnects.
 
         Never blocks, never raises on I/O errors. `now_s` is the caller's clock: it times the
         reconnect backoff and the udpin peer expiry. on_connect runs here, after the read.
+        readable=False: the caller's select() just found fileno() not readable; a link with
+        nothing else due then skips its read syscall (what arrives since is read next time).
         """
         self._now = now_s
         out: list[MAVLinkMessage] = []
-        if not self._closed:
+        if not self._closed and (readable or not self._idle(now_s)):
             self._poll(now_s, max_bytes, out)
             if out and self._observers:
                 t = time.time()
@@ -269,6 +272,10 @@ class Link:
         return f"<{type(self).__name__} {self.url} connected={self.connected}>"
 
     # --- for subclasses --------------------------------------------------------------------------
+    def _idle(self, now_s: float) -> bool:
+        """True when _poll() would only read, nothing else being due (see poll's readable)."""
+        return False
+
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         raise NotImplementedError
 

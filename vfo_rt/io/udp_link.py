@@ -64,6 +64,9 @@ class UdpLink(Link):
             return [self._dest]
         return [a for a, t in self._peers.items() if self._now - t <= UDP_PEER_TTL_S]
 
+    def _idle(self, now_s: float) -> bool:
+        return not self.listen or now_s < self._next_expiry  # else the peer sweep is due
+
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         mav, sock, view, peers = self.mav, self._sock, self._rxview, self._peers
         joined: list[Any] = []

@@ -16,6 +16,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Collection
 from typing import Any, Protocol
 
 from vfo_rt.io.clock import Clock, Deadlines, LoopStats
@@ -48,7 +49,7 @@ class Host(Protocol):
     def fw(self) -> _Firmware: ...
 
     def fds(self) -> list[int]: ...
-    def read_links(self, wall_s: float) -> bool: ...
+    def read_links(self, wall_s: float, ready: Collection[int] | None = None) -> bool: ...
     def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True,
              read: bool = False) -> None: ...
     def tick(self, loop_s: float, wall_s: float) -> None: ...  # step(read=True)
@@ -144,8 +145,9 @@ class Loop:
                     break
                 fds = svc.fds()
                 if fds and waitable:
-                    if wall.wait_readable(fds, target - SPIN_MARGIN_S):  # type: ignore[attr-defined]
-                        if svc.read_links(wall.now()) and lock is not None:
+                    ready = wall.wait_readable(fds, target - SPIN_MARGIN_S)  # type: ignore[attr-defined]
+                    if ready:
+                        if svc.read_links(wall.now(), ready) and lock is not None:
                             lock.arrival(svc.fw.odom.wall_s, dl.t0_s)
                 else:
                     wall.sleep_until(target - SPIN_MARGIN_S)
@@ -170,13 +172,14 @@ class Loop:
         waitable = hasattr(wall, "wait_readable")
         while not self._stopped(stop, max_ticks):
             fds = svc.fds()
+            ready = None
             if fds and waitable:
-                wall.wait_readable(fds, wall.now() + VEHICLE_POLL_S)  # type: ignore[attr-defined]
+                ready = wall.wait_readable(fds, wall.now() + VEHICLE_POLL_S)  # type: ignore[attr-defined]
             else:
                 wall.sleep_until(wall.now() + 0.001)
             now = wall.now()
             try:
-                svc.read_links(now)
+                svc.read_links(now, ready or None)  # none ready (a timeout): read every link
                 if svc.fw.odom_seq != last_seq:
                     last_seq = svc.fw.odom_seq
                     t0 = time.perf_counter()

@@ -14,6 +14,7 @@ import logging
 import os
 import time
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -306,8 +307,9 @@ class Service(Pilot):
                 log_protocol("to", f"{o.dest[0]}/{o.dest[1]}" if o.dest else "every ground station", o.msg)
             self.router.send(o)
 
-    def read_links(self, wall_s: float) -> bool:
-        """Drain every link (bounded) and dispatch. True when a new odometry sample came."""
+    def read_links(self, wall_s: float, ready: Collection[int] | None = None) -> bool:
+        """Drain every link (bounded) and dispatch. True when a new odometry sample came.
+        ready: the fds a select() just found readable (None: unknown, read every link)."""
         new_odom = False
         fw = self.fw
         debug = self._debug
@@ -324,7 +326,9 @@ class Service(Pilot):
                 self._outbox += statustext(sev, f"fw: {text}"[:50])
             fw.statustexts.clear()
         for link in self.gcs:
-            for m in link.poll(wall_s):
+            fd = link.fileno() if ready is not None else None
+            readable = fd is None or ready is None or fd in ready
+            for m in link.poll(wall_s, readable=readable):
                 self.router.handle(m, link, wall_s)
         self.flush()
         return new_odom
