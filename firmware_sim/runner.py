@@ -123,7 +123,12 @@ class Runner:
     def _run_lockstep(self) -> None:
         while not self._done():
             deadline = time.monotonic() + self.clock.lockstep_timeout_s
-            self._pump(stop_on_release=True)
+            # A sample just went out: its answer is seldom back yet (and select() below returns
+            # at once if it is), so read first only for what is owed (messages left from the
+            # last pump, an unsent frame tail) or when no answer is awaited (nothing else
+            # would read then).
+            if self._inbox or self.v.awaiting_ms is None or self.io.pending_output():
+                self._pump(stop_on_release=True)
             while self.v.awaiting_ms is not None and not self.stopping:
                 left = deadline - time.monotonic()
                 if left <= 0.0:

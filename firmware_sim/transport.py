@@ -86,6 +86,10 @@ class MavIO:
             else:
                 to[0].send(msg, to=to[1])
 
+    def pending_output(self) -> bool:
+        """Some link holds a frame's tail that poll() must push out."""
+        return any(link.pending_output() for link in self.links)
+
     def wait(self, timeout_s: float) -> None:
         """Block until input may be there or the timeout passes."""
         fds = [fd for fd in (link.fileno() for link in self.links) if fd is not None]

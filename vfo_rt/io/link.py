@@ -186,6 +186,10 @@ class Link:
         """Addresses we currently talk to (udpin: live peers, tcpin: clients)."""
         return []
 
+    def pending_output(self) -> bool:
+        """A frame's tail is waiting for the OS to take it (poll() pushes it out)."""
+        return False
+
     def add_observer(self, observer: LinkObserver) -> None:
         self._observers.append(observer)
 

@@ -48,6 +48,9 @@ class _RetryingStreamLink(Link):
     def peers(self) -> list[Any]:
         return [self._st.peer] if self._st is not None else []
 
+    def pending_output(self) -> bool:
+        return self._st is not None and bool(self._st.pending)
+
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         st = self._st
         if st is None:
@@ -278,6 +281,9 @@ class TcpServerLink(Link):
     @property
     def peers(self) -> list[Any]:
         return [st.peer for st in self._clients.values()]
+
+    def pending_output(self) -> bool:
+        return any(st.pending for st in self._clients.values())
 
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         lfd = self._listener.fileno()
