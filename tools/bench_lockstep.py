@@ -44,6 +44,20 @@ def _cpu_s(pid: int) -> tuple[float, float]:
     return int(fields[11]) / tck, int(fields[12]) / tck
 
 
+def _run_ns(pid: int) -> int:
+    """Time on a CPU of all a process's threads so far, ns (/proc/PID/task/*/schedstat: exact,
+    where /proc/PID/stat counts 10 ms clock ticks)."""
+    import os
+
+    total = 0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            total += int(Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return total
+
+
 def _ctx_switches(pid: int) -> int:
     n = 0
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -78,6 +92,7 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
         gcs.upload(sima_items(), progress=None)
         gcs.require(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         cpu0 = {"sim": _cpu_s(sim.pid), "svc": _cpu_s(svc.pid)}
+        run0 = {"sim": _run_ns(sim.pid), "svc": _run_ns(svc.pid)}
         ctx0 = {"sim": _ctx_switches(sim.pid), "svc": _ctx_switches(svc.pid)}
         if profile_dir:
             for p in (sim, svc):
@@ -93,6 +108,7 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
         cpu = {k: tuple(b - a for a, b in zip(cpu0[k], _cpu_s(p.pid)))
                for k, p in (("sim", sim), ("svc", svc))}
         ctx = {k: _ctx_switches(p.pid) - ctx0[k] for k, p in (("sim", sim), ("svc", svc))}
+        run = {k: (_run_ns(p.pid) - run0[k]) * 1e-9 for k, p in (("sim", sim), ("svc", svc))}
         sim_s = float(m.group(1))
     finally:
         gcs.close()
@@ -100,7 +116,24 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
         procs.stop(sim)
     return {"speed": sim_s / wall, "sim_s": sim_s, "wall_s": wall, "sim_cpu_s": sum(cpu["sim"]),
             "svc_cpu_s": sum(cpu["svc"]), "sim_sys_s": cpu["sim"][1], "svc_sys_s": cpu["svc"][1],
-            "steps": sim_s * RATE_HZ, "sim_ctx": ctx["sim"], "svc_ctx": ctx["svc"]}
+            "steps": sim_s * RATE_HZ, "sim_ctx": ctx["sim"], "svc_ctx": ctx["svc"],
+            "sim_run_s": run["sim"], "svc_run_s": run["svc"]}
+
+
+def split_text(path: Path, steps: float) -> str:
+    """tools.bench_split's output as 'phase us' pairs, largest first, the wrappers' own cost
+    taken out (each wrapped call charged its calibrated overhead)."""
+    import json
+
+    d = json.loads(path.read_text())
+    ov = d["wrapper_overhead_s"]
+    parts = sorted(((k, max(0.0, t - c * ov) / steps * 1e6) for k, (t, c) in d["phases"].items()
+                    if c), key=lambda kv: -kv[1])
+    total = d["process_cpu_s"] / steps * 1e6
+    calls = sum(c for _t, c in d["phases"].values()) / steps
+    shown = ", ".join(f"{k} {v:.1f}" for k, v in parts if v >= 0.5)
+    return (f"{shown}; process {total:.1f} us/step incl. {calls:.0f} wrapped calls x "
+            f"{ov * 1e6:.2f} us")
 
 
 def mavlink_costs_us(repeat: int = 5, number: int = 2000) -> dict[str, float]:
@@ -141,9 +174,10 @@ def _flight_note(label: str, flights: list[dict[str, float]]) -> str:
     n = f["steps"]
     each = ", ".join(f"{g['speed']:.0f}x" for g in flights)
     return (f"{label}: median of {len(flights)} ({each}); {f['sim_s']:.2f} sim s in {f['wall_s']:.2f} wall s = "
-            f"{f['wall_s'] / n * 1e3:.3f} ms per 20 ms step; CPU per step (of it in the kernel): "
-            f"sim {f['sim_cpu_s'] / n * 1e3:.3f} ({f['sim_sys_s'] / n * 1e3:.3f}) ms, service "
-            f"{f['svc_cpu_s'] / n * 1e3:.3f} ({f['svc_sys_s'] / n * 1e3:.3f}) ms; context "
+            f"{f['wall_s'] / n * 1e3:.3f} ms per 20 ms step; CPU per step (schedstat, exact): "
+            f"sim {f['sim_run_s'] / n * 1e6:.1f} us, service {f['svc_run_s'] / n * 1e6:.1f} us; "
+            f"of it in the kernel (10 ms ticks, rough): sim {f['sim_sys_s'] / n * 1e3:.3f} ms, "
+            f"service {f['svc_sys_s'] / n * 1e3:.3f} ms; context "
             f"switches per step: sim {f['sim_ctx'] / n:.1f}, service {f['svc_ctx'] / n:.1f}")
 
 
@@ -206,8 +240,8 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
         res.notes.append(_flight_note("lockstep placed by the OS", free))
     costs = mavlink_costs_us()
     f = _median_flight(pinned)
-    svc_us = f["svc_cpu_s"] / f["steps"] * 1e6
-    sim_us = f["sim_cpu_s"] / f["steps"] * 1e6
+    svc_us = f["svc_run_s"] / f["steps"] * 1e6
+    sim_us = f["sim_run_s"] / f["steps"] * 1e6
     svc_mav = costs["decode ODOMETRY"] + costs["encode SET_POSITION_TARGET_LOCAL_NED"]
     sim_mav = costs["encode ODOMETRY"] + costs["decode SET_POSITION_TARGET_LOCAL_NED"]
     res.notes.append(
@@ -216,6 +250,12 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
         f"{svc_mav:.0f} of the service's {svc_us:.0f} us per step and {sim_mav:.0f} of the "
         f"simulator's {sim_us:.0f} us (plus the 10 Hz pose messages)")
     if not cfg.quick:
+        with processes() as procs, tempfile.TemporaryDirectory() as tmp:
+            sf = fly_sima(procs, Path(tmp), cpu=cpu, tool="tools.bench_split")
+            for name, who in (("svc", "vfo-rt"), ("sim", "vfo-sim")):
+                res.notes.append(f"lockstep CPU split of {who}, us per step (thread_time per "
+                                 f"phase, tools.bench_split; {sf['speed']:.0f}x while split): "
+                                 + split_text(Path(tmp) / f"{name}.prof", sf["steps"]))
         with processes() as procs, tempfile.TemporaryDirectory() as tmp:
             pf = fly_sima(procs, Path(tmp), cpu=cpu)
             for name, who in (("svc", "vfo-rt"), ("sim", "vfo-sim")):
