@@ -161,3 +161,32 @@ def test_a_pilot_taking_the_autopilot_out_of_guided_stops_and_auto_resumes() -> 
     # the pilot disarms it on the RC while it is out of GUIDED: nothing is commanded
     d.handle(Event.FW_LEFT_GUIDED)
     assert d.handle(Event.DROP_ARM) == [] and d.engagement is Engagement.DISARMED
+
+
+def test_every_event_in_every_state_combination_matches_the_table_walk() -> None:
+    """handle() answers events no current state has a row for without walking the table: the
+    result (actions, refusal, states, on_change calls) must be the walk's in every case."""
+    import itertools
+
+    def walk(d: Driving, event: Event) -> tuple:
+        steps = [TABLE.get((s, event)) for s in d.states]
+        for step in steps:
+            if step is not None and step.refuse is not None:
+                return ("refused", step.refuse)
+        return ("actions", [st.action for st in steps if st is not None and st.action])
+
+    for combo in itertools.product(*REGIONS):
+        for event in Event:
+            d = Driving(*combo)
+            changes: list[tuple] = []
+            d.on_change = lambda a, b, e: changes.append((a, b, e))
+            want = walk(Driving(*combo), event)
+            try:
+                got: tuple = ("actions", d.handle(event))
+            except Refused as exc:
+                got = ("refused", str(exc))
+            assert got == want
+            moved = [(s, st.to) for s in combo
+                     if (st := TABLE.get((s, event))) is not None and st.to is not None]
+            if got[0] == "refused" or not moved:
+                assert d.states == combo and (got[0] == "refused" or not changes)

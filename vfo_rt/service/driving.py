@@ -210,6 +210,12 @@ TABLE: dict[tuple[State, Event], Step] = {
     (S.GUIDED, V.MISSION_START): Step(S.HOLD),
 }
 del P, E, OD, S, V
+# event -> the states with a row for it: an event no current state has a row for (the
+# controller's STEPPED, every tick) is answered without building the steps
+_HAS_ROW: dict[Event, frozenset[State]] = {}
+for (_s, _e) in TABLE:
+    _HAS_ROW[_e] = _HAS_ROW.get(_e, frozenset()) | {_s}
+del _s, _e
 
 AUTO_PHASES = frozenset({Phase.AUTO_READY, Phase.AUTO_LIVE, Phase.AUTO_STALE})
 UNDER_WAY = frozenset({Phase.PAUSED, Phase.STALE, Phase.AUTO_LIVE, Phase.AUTO_STALE})
@@ -249,6 +255,10 @@ class Driving:
 
     def handle(self, event: Event) -> list[str]:
         """Apply `event`; the actions to take, in region order. Raises Refused."""
+        rows = _HAS_ROW.get(event)
+        if rows is None or (self.phase not in rows and self.engagement not in rows
+                            and self.odometry not in rows and self.stop not in rows):
+            return []
         states = self.states
         steps = [TABLE.get((s, event)) for s in states]
         for step in steps:
