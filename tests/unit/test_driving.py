@@ -179,7 +179,7 @@ def test_every_event_in_every_state_combination_matches_the_table_walk() -> None
         for event in Event:
             d = Driving(*combo)
             changes: list[tuple] = []
-            d.on_change = lambda a, b, e: changes.append((a, b, e))
+            d.on_change = lambda a, b, e, c=changes: c.append((a, b, e))
             want = walk(Driving(*combo), event)
             try:
                 got: tuple = ("actions", d.handle(event))
