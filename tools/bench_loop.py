@@ -210,8 +210,11 @@ def median_run(runs: list[LoopRun]) -> LoopRun:
                    steal_s=sum(r.steal_s for r in runs))
 
 
-def _late(events: list[tuple[float, float]]) -> str:
-    return ", ".join(f"{t:.2f} s {x * 1e3:.1f} ms late" for t, x in events) or "none"
+def _late(events: list[tuple[float, float]], most: int = 12) -> str:
+    """The first `most` events (a stalled machine can give hundreds), and how many more."""
+    text = ", ".join(f"{t:.2f} s {x * 1e3:.1f} ms late" for t, x in events[:most]) or "none"
+    return text + (f" and {len(events) - most} more (worst {max(x for _t, x in events) * 1e3:.1f}"
+                   " ms)" if len(events) > most else "")
 
 
 def _pct(values: list[float], p: float) -> float:
