@@ -24,6 +24,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from vfo_rt.io import fast_decode, fast_encode
 from vfo_rt.mavlink import signing as _signing
 
 MAVLinkMessage = mavlink.MAVLink_message
@@ -185,6 +186,10 @@ class Link:
         """Addresses we currently talk to (udpin: live peers, tcpin: clients)."""
         return []
 
+    def pending_output(self) -> bool:
+        """A frame's tail is waiting for the OS to take it (poll() pushes it out)."""
+        return False
+
     def add_observer(self, observer: LinkObserver) -> None:
         self._observers.append(observer)
 
@@ -197,15 +202,18 @@ class Link:
         self.signing = signing
         self.mav.signing = signing if signing is not None else mavlink.MAVLinkSigning()
 
-    def poll(self, now_s: float, max_bytes: int = RX_CHUNK) -> list[MAVLinkMessage]:
+    def poll(self, now_s: float, max_bytes: int = RX_CHUNK, readable: bool = True
+             ) -> list[MAVLinkMessage]:
         """Read and parse what has arrived (about max_bytes at most) and drive reconnects.
 
         Never blocks, never raises on I/O errors. `now_s` is the caller's clock: it times the
         reconnect backoff and the udpin peer expiry. on_connect runs here, after the read.
+        readable=False: the caller's select() just found fileno() not readable; a link with
+        nothing else due then skips its read syscall (what arrives since is read next time).
         """
         self._now = now_s
         out: list[MAVLinkMessage] = []
-        if not self._closed:
+        if not self._closed and (readable or not self._idle(now_s)):
             self._poll(now_s, max_bytes, out)
             if out and self._observers:
                 t = time.time()
@@ -225,7 +233,9 @@ class Link:
         self._last_tx_ok = False
         self._to = to
         try:
-            self.mav.send(msg)  # packs, then calls _MavWriter.write -> send_bytes
+            # packs, then calls _MavWriter.write -> send_bytes (the hot messages packed leaner)
+            if not fast_encode.send(self.mav, msg):
+                self.mav.send(msg)
         finally:
             self._to = None
         return self._last_tx_ok
@@ -266,6 +276,10 @@ class Link:
         return f"<{type(self).__name__} {self.url} connected={self.connected}>"
 
     # --- for subclasses --------------------------------------------------------------------------
+    def _idle(self, now_s: float) -> bool:
+        """True when _poll() would only read, nothing else being due (see poll's readable)."""
+        return False
+
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         raise NotImplementedError
 
@@ -280,7 +294,7 @@ class Link:
         """Parse received bytes with `mav`, appending valid messages (tagged `_link_peer`)."""
         self.stats.rx_bytes += len(data)
         errors = mav.total_receive_errors
-        msgs = mav.parse_buffer(data)
+        msgs = fast_decode.parse_buffer(mav, data)  # pymavlink's, hot frames decoded leaner
         if msgs:
             for m in msgs:
                 if isinstance(m, mavlink.MAVLink_bad_data):

@@ -228,6 +228,12 @@ TABLE: dict[tuple[State, Event], Step] = {
     (G.BREACHED, V.MISSION_START): Step(refuse="Mission start: fence breached"),
 }
 del P, E, OD, S, G, V
+# event -> the states with a row for it: an event no current state has a row for (the
+# controller's STEPPED, every tick) is answered without building the steps
+_HAS_ROW: dict[Event, frozenset[State]] = {}
+for (_s, _e) in TABLE:
+    _HAS_ROW[_e] = _HAS_ROW.get(_e, frozenset()) | {_s}
+del _s, _e
 
 AUTO_PHASES = frozenset({Phase.AUTO_READY, Phase.AUTO_LIVE, Phase.AUTO_STALE})
 UNDER_WAY = frozenset({Phase.PAUSED, Phase.STALE, Phase.AUTO_LIVE, Phase.AUTO_STALE})
@@ -268,7 +274,10 @@ class Driving:
 
     def handle(self, event: Event) -> list[str]:
         """Apply `event`; the actions to take, in region order. Raises Refused."""
-        states = self.states
+        rows = _HAS_ROW.get(event)
+        states = self.states  # every region: one added later can't be missed here
+        if rows is None or rows.isdisjoint(states):
+            return []
         steps = [TABLE.get((s, event)) for s in states]
         for step in steps:
             if step is not None and step.refuse is not None:
