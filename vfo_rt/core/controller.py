@@ -167,11 +167,11 @@ class VfoController:
         self.plan = plan
         self._n = plan.n
         self._kp = plan.kp
-        # Per-segment tuples, index i-1: target, eta*sgn, sgn, eps, U2, cos/sin of theta_ti,
+        # Per-segment tuples, index i-1: target, eta_i*sgn, sgn, eps, U2, cos/sin of theta_ti,
         # "is the last segment", mission seq. step() unpacks the current one (self._cur).
         n = plan.n
         self._seg = [
-            (w.x_m, w.y_m, plan.eta * float(w.sgn), float(w.sgn), w.eps_m, w.u2_mps,
+            (w.x_m, w.y_m, plan.eta_of(i) * float(w.sgn), float(w.sgn), w.eps_m, w.u2_mps,
              math.cos(th), math.sin(th), i == n, w.seq)
             for i, (w, th) in enumerate(zip(plan.waypoints, plan.theta_rad, strict=True), start=1)
         ]

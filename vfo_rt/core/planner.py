@@ -45,6 +45,13 @@ class Plan:
     eta: float
     t_hat_s: tuple[float | None, ...]  # bound (44) per segment; None where the start is unknown
     start_xy: tuple[float, float] | None
+    # eta of each segment (index i-1), when they differ (corridor shaping, VFO_AUTO_ETA);
+    # None: `eta` on every segment.
+    etas: tuple[float, ...] | None = None
+
+    def eta_of(self, i: int) -> float:
+        """eta of segment i (1..N)."""
+        return self.eta if self.etas is None else self.etas[i - 1]
 
     @property
     def n(self) -> int:
@@ -102,8 +109,10 @@ def plan_orientations(
     theta_final_rad: float,
     kp: float,
     eta: float,
+    etas: Sequence[float] | None = None,
 ) -> list[float]:
-    """theta_t1 .. theta_tN for way-point positions 1..N (S0-S7). No validation: see plan()."""
+    """theta_t1 .. theta_tN for way-point positions 1..N (S0-S7). No validation: see plan().
+    etas: each segment's eta (index i-1) instead of `eta` on all."""
     n = len(xs)
     theta = [0.0] * n
     th = theta_final_rad
@@ -113,7 +122,7 @@ def plan_orientations(
         ex = xs[i] - xs[i - 1]
         ey = ys[i] - ys[i - 1]
         s = sgns[i]
-        k = eta * s * hypot(ex, ey)
+        k = (eta if etas is None else etas[i]) * s * hypot(ex, ey)
         hx = kp * ex - k * cos(th)
         hy = kp * ey - k * sin(th)
         a = atan2(s * hy, s * hx)
@@ -134,23 +143,31 @@ def plan(
     kp: float,
     eta: float,
     start_xy: tuple[float, float] | None = None,
+    etas: Sequence[float] | None = None,
 ) -> Plan:
-    """Validate the task and plan it. Raises VfoInputError naming the item and the rule."""
+    """Validate the task and plan it. Raises VfoInputError naming the item and the rule.
+    etas: a per-segment eta (each in (0, kp)); None: `eta` on every segment."""
     wps = tuple(waypoints)
     check_gains(kp, eta)
+    seg_etas = None if etas is None else tuple(float(e) for e in etas)
+    if seg_etas is not None:
+        if len(seg_etas) != len(wps):
+            raise VfoInputError(None, "one eta per segment", f"{len(seg_etas)} for {len(wps)}")
+        for e in seg_etas:
+            check_gains(kp, e)
     if not math.isfinite(theta_final_rad):
         raise VfoInputError(len(wps) or None, "final orientation must be finite")
     _check_waypoints(wps, start_xy)
     xs = [w.x_m for w in wps]
     ys = [w.y_m for w in wps]
-    theta = plan_orientations(xs, ys, [w.sgn for w in wps], theta_final_rad, kp, eta)
+    theta = plan_orientations(xs, ys, [w.sgn for w in wps], theta_final_rad, kp, eta, seg_etas)
     t_hat: list[float | None] = []
     prev = start_xy
-    for w in wps:
+    for i, w in enumerate(wps):
         if prev is None:
             t_hat.append(None)
         else:
             d = math.hypot(w.x_m - prev[0], w.y_m - prev[1])
-            t_hat.append(segment_bound_s(d, w.u2_mps, kp, eta))
+            t_hat.append(segment_bound_s(d, w.u2_mps, kp, eta if seg_etas is None else seg_etas[i]))
         prev = (w.x_m, w.y_m)
-    return Plan(wps, tuple(theta), kp, eta, tuple(t_hat), start_xy)
+    return Plan(wps, tuple(theta), kp, eta, tuple(t_hat), start_xy, seg_etas)
