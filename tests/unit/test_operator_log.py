@@ -45,7 +45,8 @@ def test_the_story_of_a_mission_and_silence_while_it_drives(caplog):
     r.tick(5)
     said = messages(caplog, "vfo_rt.status")
     assert said[0].startswith("Mission: 5 WP, predicted ")
-    assert said[1:3] == ["Armed", "AUTO: mission started"]
+    assert said[1].startswith("max ") and " m off at WP" in said[1]  # the predicted path
+    assert said[2:4] == ["Armed", "AUTO: mission started"]
     told = r.texts()
     assert said == told  # every STATUSTEXT, once, in order
     assert [t for t in messages(caplog, "vfo_rt.state") if not t.startswith("firmware:")] == [

@@ -47,6 +47,11 @@ class CorridorError(ValueError):
         super().__init__(f"corridor {corridor_m:g} m cannot be kept: predicted "
                          f"{prediction.max_dev_m:.2f} m off")
 
+    @property
+    def unchecked(self) -> bool:
+        """The prediction did not reach the end (too long, or no convergence)."""
+        return not (self.prediction.complete and self.prediction.all_within_eps)
+
 
 @dataclass(frozen=True)
 class Shaped:
@@ -154,5 +159,7 @@ def shape(
     else:
         pred, stats = run(plan)
     if corridor_m > 0.0:
+        if not (pred.complete and pred.all_within_eps):
+            raise CorridorError(corridor_m, pred)  # cannot be checked: refused, not guessed
         plan, pred = keep_corridor(plan, pred, stats, run, corridor_m)
     return Shaped(plan, pred, run.runs)

@@ -25,6 +25,9 @@ from vfo_rt.core.unicycle import step_exact
 from vfo_rt.core.vfo import ControllerConfig
 
 MAX_PATH_POINTS = 2000  # the path kept in a Prediction (decimated beyond)
+# Longest prediction by default, in control steps: about 0.2 s of CPU in pure Python, so an
+# upload is answered in time however long the mission (beyond, it is predicted in part).
+MAX_PREDICT_STEPS = 30_000
 
 
 @dataclass(frozen=True)
@@ -143,7 +146,8 @@ def predict(
 ) -> Prediction:
     """Drive `plan` offline from start_pose (theta, x, y) and measure the run. plant None: the
     one config.lag_tau_s describes (model_plant). t_max_s None: 3x the plan's bound (44) plus a
-    minute, so a mission that does not converge ends the prediction in bounded time."""
+    minute, at most MAX_PREDICT_STEPS periods: the prediction ends in bounded time (a run that
+    has not completed by then is `complete=False`)."""
     return predict_segments(plan, config, start_pose, rate_hz, plant, t_max_s)[0]
 
 
@@ -160,7 +164,8 @@ def predict_segments(
         plant = model_plant(config.lag_tau_s, start_pose)
     if t_max_s is None:
         bound = plan.predicted_duration_s
-        t_max_s = 60.0 + 3.0 * (bound if bound is not None else 600.0)
+        t_max_s = min(60.0 + 3.0 * (bound if bound is not None else 600.0),
+                      MAX_PREDICT_STEPS / rate_hz)
     res = simulate(plan, config, start_pose=start_pose, rate_hz=rate_hz, t_max_s=t_max_s,
                    record=True, plant=plant)
     tr = res.trace

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.vfo import ControllerConfig, Limits
-from vfo_rt.mission.route import MAX_DIST_DEFAULT_M
+from vfo_rt.mission.route import MAX_DIST_DEFAULT_M, RouteSettings
 
 REAL32: int = mav.MAV_PARAM_TYPE_REAL32
 INT32: int = mav.MAV_PARAM_TYPE_INT32
@@ -94,6 +94,11 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _p("VFO_SETTLE_V", REAL32, 0.02, 0.001, 1.0, "m/s", "At rest: mean speed below this"),
     _p("VFO_SETTLE_W", REAL32, 0.05, 0.001, 1.0, "rad/s", "At rest: mean turn rate below this"),
     _p("VFO_REVERSE", INT8, 0, 0, 1, "", "1: the law may back up inside a forward segment"),
+    _p("VFO_CORRIDOR", REAL32, 0.0, 0.0, 100.0, "m",
+       "Predicted path must stay this close to the straight segments (per-segment eta "
+       "shaping), else the upload is refused; 0 = off"),
+    _p("VFO_AUTO_ETA", INT8, 0, 0, 1, "",
+       "1: choose eta per segment from predicted paths (shortest path in the corridor)"),
 )
 
 # The paper's setting (Tables 1-4): its profile and final stage, limits off, reversing allowed.
@@ -118,6 +123,13 @@ def controller_config(v: Mapping[str, Value]) -> ControllerConfig:
         settle_speed_mps=float(v["VFO_SETTLE_V"]),
         settle_rate_radps=float(v["VFO_SETTLE_W"]),
     )
+
+
+def route_settings(v: Mapping[str, Value]) -> RouteSettings:
+    """The route settings (gains, speed, radius, range) from parameter values."""
+    return RouteSettings(kp=float(v["VFO_KP"]), eta=float(v["VFO_ETA"]),
+                         u2_mps=float(v["WP_SPEED"]), eps_m=float(v["WP_RADIUS"]),
+                         max_dist_m=float(v["VFO_MAX_DIST"]))
 
 
 CrossCheck = tuple[tuple[str, ...], Callable[[Mapping[str, Value]], str | None]]

@@ -30,11 +30,12 @@ from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
+from vfo_rt.mavlink.mission_plan import Prepared, prediction_texts, prepare_mission
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
-from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
+from vfo_rt.mission.route import Route, RouteError
 from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
 from vfo_rt.service.oplog import log_protocol
 from vfo_rt.service.streams import Streams
@@ -77,6 +78,7 @@ class Pilot:
         self._mission_dirty = False
         self._stepped_seq = -1
         self._reported_passes = 0
+        self._prepared: Prepared | None = None  # the last mission planned, with its prediction
 
     # ---- the driving state, read --------------------------------------------------------
     @property
@@ -350,23 +352,22 @@ class Pilot:
         }) + "\n")
 
     # ---- the mission ---------------------------------------------------------------------
-    def _route_settings(self) -> RouteSettings:
-        p = self.params.get
-        return RouteSettings(kp=float(p("VFO_KP")), eta=float(p("VFO_ETA")),
-                             u2_mps=float(p("WP_SPEED")), eps_m=float(p("WP_RADIUS")),
-                             max_dist_m=float(p("VFO_MAX_DIST")))
-
     def _controller_config(self) -> ControllerConfig:
         return controller_config(self.params.snapshot())
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:
-        start = (self.fw.odom.x_m, self.fw.odom.y_m) if self.fw.odom else None
+        """Plan, shape and predict (mission_plan.prepare_mission) from the current pose, or
+        home when the firmware has not told it; the upload report comes from the prediction."""
+        odom = self.fw.odom
+        start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
         # Before the firmware tells its origin, the one the mission was planned with stands in.
         origin = self.fw.origin_latlon or self.saved_origin
         try:
-            return build_route(items, self._route_settings(), origin, start)
+            prep = prepare_mission(items, self.params.snapshot(), origin, start)
         except RouteError as exc:
             raise MissionRejected(exc.result, exc.message, exc.seq) from exc
+        self._prepared = prep
+        return prep.route
 
     def _replace_mission(self, items: list[MissionItem], route: Route) -> int | None:
         """A complete, accepted upload: swap atomically. Under way, driving continues toward
@@ -378,10 +379,8 @@ class Pilot:
             seg = route.segment_of_seq(max(self.missions.current_seq, 1)) or route.plan.n
         self._install_route(route, seg, keep=keep)
         self._mission_dirty = True
-        n = route.n_waypoints
-        d = route.plan.predicted_duration_s if route.plan else None
-        text = f"Mission: {n} WP" + (f", predicted {d:.1f} s" if d is not None else "")
-        self._outbox += statustext(SEV_INFO, text)
+        for text in self._prediction_texts(route):
+            self._outbox += statustext(SEV_INFO, text)
         # the mission server makes this item current
         return route.plan.waypoints[seg - 1].seq if route.plan is not None else None
 
@@ -422,6 +421,14 @@ class Pilot:
             route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
         self._install_route(route, seg, keep=keep)
         self._outbox += statustext(SEV_INFO, f"Re-planned after {why}")
+        for text in self._prediction_texts(route)[1:]:
+            self._outbox += statustext(SEV_INFO, text)
+
+    def _prediction_texts(self, route: Route) -> list[str]:
+        prep = self._prepared
+        if prep is not None and prep.route is route:
+            return prediction_texts(prep)
+        return [f"Mission: {route.n_waypoints} WP"]
 
     def _on_set_current_msg(self, seq: int) -> bool:
         return self.set_mission_current(seq)[0] == ACCEPTED

@@ -43,7 +43,8 @@ from vfo_rt.service.streams import Streams
 log = logging.getLogger("vfo_rt.service.service")
 
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
-ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS"})  # change -> re-plan
+ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS",  # change -> re-plan
+                          "VFO_CORRIDOR", "VFO_AUTO_ETA"})
 CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
                                "VFO_WMAX", "VFO_VMAX", "VFO_TRACK_W", "VFO_WHEEL_MAX",
                                "VFO_LAG_TAU", "VFO_SETTLE_T", "VFO_SETTLE_V", "VFO_SETTLE_W",
