@@ -1,0 +1,151 @@
+"""The predicted path (core.prediction), corridor shaping and eta choice (core.corridor),
+the one pipeline (mavlink.mission_plan) and the service's upload report and refusals."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from tests.unit.test_service_unit import ACC, Rig, sim_a
+from vfo_rt.core.planner import Waypoint, plan
+from vfo_rt.core.prediction import polyline_deviation, predict
+from vfo_rt.core.vfo import ControllerConfig
+from vfo_rt.mavlink.mission_plan import prepare_mission
+from vfo_rt.mavlink.modes import AUTO
+from vfo_rt.mavlink.params import ParamStore
+from vfo_rt.mission.route import RouteError
+from vfo_rt.testing.mission_set import square_mission, zigzag_mission
+
+
+def values(**kw: float) -> dict:
+    v = ParamStore().snapshot()
+    v["VFO_WMAX"] = 2.0
+    v.update(kw)
+    return v
+
+
+def test_polyline_deviation_by_hand():
+    px, py = [0.0, 2.0, 2.0], [0.0, 0.0, 2.0]  # east 2 m, then north 2 m (x, y as given)
+    xs = [1.0, 3.0, 1.0, 2.0]
+    ys = [1.0, 3.0, -0.5, 1.0]
+    # (1,1): 1 from both segments; (3,3): sqrt(2) from the end (2,2); (1,-0.5): 0.5; (2,1): 0
+    d, k = polyline_deviation(xs, ys, px, py)
+    assert k == 1 and d == pytest.approx(math.sqrt(2.0))
+    d, k = polyline_deviation([1.0, 1.0], [1.0, -0.5], px, py)
+    assert (d, k) == (pytest.approx(1.0), 0)
+    assert polyline_deviation([2.0], [1.0], px, py) == (0.0, 0)
+    assert polyline_deviation([], [], px, py) == (0.0, -1)
+    assert polyline_deviation([3.0], [4.0], [0.0], [0.0]) == (pytest.approx(5.0), 0)
+
+
+def test_straight_segment_prediction():
+    p = plan([Waypoint(3.0, 0.0, eps_m=0.01)], 0.0, 5.0, 3.5, start_xy=(0.0, 0.0))
+    pr = predict(p, ControllerConfig(), (0.0, 0.0, 0.0), 50.0)
+    assert pr.complete and pr.all_within_eps
+    assert pr.max_dev_m < 1e-9  # on the line all along
+    assert pr.polyline_length_m == pytest.approx(3.0)
+    assert 2.98 < pr.path_length_m <= 3.0 + 1e-9
+    assert pr.max_abs_u1_radps < 1e-9
+    assert 3.0 / 0.4 < pr.duration_s < 60.0  # the paper's profile slows down exponentially
+    assert pr.path_x_m[0] == 0.0 and pr.path_x_m[-1] == pytest.approx(3.0, abs=0.01)
+
+
+def test_a_corner_is_measured_where_it_bows_out():
+    p = plan([Waypoint(3.0, 0.0), Waypoint(3.0, 3.0)], math.pi / 2, 5.0, 3.5, (0.0, 0.0))
+    pr = predict(p, ControllerConfig(), (0.0, 0.0, 0.0), 50.0)
+    assert pr.max_dev_m > 0.2  # VFO's default eta bows out
+    d, _ = polyline_deviation(pr.path_x_m, pr.path_y_m, [0, 3, 3], [0, 0, 3])
+    assert d == pytest.approx(pr.max_dev_m, abs=0.01)
+    assert pr.max_dev_segment in (1, 2) and pr.path_length_m > pr.polyline_length_m
+
+
+def test_per_segment_eta_equal_to_the_global_one_is_the_same_plan():
+    wps = [Waypoint(2.0, 0.0), Waypoint(2.0, 2.0), Waypoint(0.0, 3.0)]
+    a = plan(wps, 1.0, 5.0, 3.5, (0.0, 0.0))
+    b = plan(wps, 1.0, 5.0, 3.5, (0.0, 0.0), etas=[3.5, 3.5, 3.5])
+    assert a.theta_rad == b.theta_rad and a.t_hat_s == b.t_hat_s
+    assert predict(a, ControllerConfig()).path_x_m == predict(b, ControllerConfig()).path_x_m
+
+
+def test_corridor_keeps_the_square_inside():
+    items = square_mission()
+    off = prepare_mission(items, values(), None, None)
+    assert off.prediction is not None and off.prediction.max_dev_m > 0.5  # 0.88 m measured
+    on = prepare_mission(items, values(VFO_CORRIDOR=0.25), None, None)
+    pr = on.prediction
+    assert pr is not None and pr.max_dev_m <= 0.25 and pr.complete and pr.all_within_eps
+    assert on.route.plan is not None and on.route.plan.etas is not None
+    # the same way-points (no auxiliary ones), each passed
+    assert on.route.plan.waypoints == off.route.plan.waypoints
+    assert pr.duration_s <= 1.15 * off.prediction.duration_s
+    assert any("corridor 0.25 m" in n for n in on.notes)
+
+
+def test_an_infeasible_corridor_is_refused_with_the_deviation_named():
+    with pytest.raises(RouteError) as e:
+        prepare_mission(zigzag_mission(), values(VFO_CORRIDOR=0.001), None, None)
+    assert "corridor 0.001 m cannot be kept: predicted " in e.value.refusal
+    assert " m off near WP" in e.value.refusal
+
+
+def test_auto_eta_gives_a_shorter_path_where_it_matters():
+    items = square_mission()
+    default = prepare_mission(items, values(), None, None).prediction
+    auto = prepare_mission(items, values(VFO_AUTO_ETA=1), None, None)
+    assert default is not None and auto.prediction is not None
+    assert auto.prediction.path_length_m <= 0.97 * default.path_length_m
+    assert auto.prediction.complete and auto.prediction.all_within_eps
+    assert any("auto" in n for n in auto.notes)
+
+
+# ---- the service, sans-IO --------------------------------------------------------------------
+
+
+def test_upload_reports_the_prediction():
+    r = Rig()
+    r.tick(5)
+    mark = len(r.got)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    texts = r.texts(mark)
+    assert texts[0].startswith("Mission: 5 WP, predicted ") and " path " in texts[0]
+    assert texts[1].startswith("max ") and " m off at WP" in texts[1] and "rad/s" in texts[1]
+    assert all(len(t) <= 50 for t in texts)
+    pr = r.svc._prepared.prediction
+    assert pr.path_x_m[0] == pytest.approx(-4.0) and pr.path_y_m[0] == pytest.approx(3.5)
+
+
+def test_infeasible_corridor_upload_is_refused_and_the_old_mission_kept():
+    r = Rig()
+    r.tick(5)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    old = r.svc.route
+    mark = len(r.got)
+    r.set_param("VFO_CORRIDOR", 0.001)  # a re-plan of the active mission fails: it stays
+    assert r.svc.route is old
+    assert any(t.startswith("Re-plan failed: corridor 0.001 m cannot be kept")
+               for t in r.texts(mark))
+    mark = len(r.got)
+    ack = r.upload(zigzag_mission())
+    assert ack.type != mav.MAV_MISSION_ACCEPTED
+    said = "".join(r.texts(mark))  # long texts come in 50-char chunks
+    assert "Mission rejected: corridor 0.001 m cannot be kept: predicted" in said
+    assert r.svc.route is old and len(r.svc.missions.mission) == len(sim_a())
+
+
+def test_with_the_corridor_only_user_items_are_reached_or_current():
+    r = Rig()
+    r.tick(5)
+    r.set_param("VFO_CORRIDOR", 0.25)
+    r.set_param("VFO_AUTO_ETA", 1)
+    mark = len(r.got)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    assert r.svc.route.plan.etas is not None  # shaped
+    assert r.arm() == ACC and r.set_mode(AUTO) == ACC
+    r.tick_until(lambda: r.svc.mission_done, max_ticks=4000)
+    user = {w.seq for w in r.svc.route.plan.waypoints}
+    assert user == {1, 2, 3, 4, 5}
+    reached = [m.seq for m in r.msgs("MISSION_ITEM_REACHED", mark)]
+    assert reached == [1, 2, 3, 4, 5]
+    assert {m.seq for m in r.msgs("MISSION_CURRENT", mark)} <= user
