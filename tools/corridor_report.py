@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
 from tools.arrival import _closest
 from vfo_rt.core.prediction import point_distances
 from vfo_rt.mavlink import modes
@@ -29,6 +31,7 @@ from vfo_rt.mission.items import MissionItem
 from vfo_rt.testing import GroundStation, Harness, start_service, start_sim
 from vfo_rt.testing.mission_set import mission_set
 
+WP = mav.MAV_CMD_NAV_WAYPOINT
 PLANT_ARGS = {"ideal": ("--plant", "ideal"),
               "diffdrive": ("--plant", "diffdrive", "--track-width", "0.3", "--wheel-radius",
                             "0.05", "--wheel-max", "20", "--wheel-tau", "0.05",
@@ -82,7 +85,8 @@ def driven_metrics(rows: list[tuple[float, ...]], items: list[MissionItem]
                    ) -> tuple[float, bool]:
     """(largest distance of the true path from the polyline, every way-point within eps in
     order)."""
-    pts = [(it.x, it.y, it.param2) for it in items[1:]]
+    radius = ParamStore().get("WP_RADIUS")
+    pts = [(it.x, it.y, it.param2 or radius) for it in items[1:] if it.command == WP]
     px = [items[0].x] + [p[0] for p in pts]
     py = [items[0].y] + [p[1] for p in pts]
     dev = float(point_distances([r[2] for r in rows], [r[3] for r in rows], px, py).max())

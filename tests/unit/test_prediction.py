@@ -149,3 +149,53 @@ def test_with_the_corridor_only_user_items_are_reached_or_current():
     reached = [m.seq for m in r.msgs("MISSION_ITEM_REACHED", mark)]
     assert reached == [1, 2, 3, 4, 5]
     assert {m.seq for m in r.msgs("MISSION_CURRENT", mark)} <= user
+
+
+# ---- vfo-rt plan ------------------------------------------------------------------------------
+
+
+def _plan_cli(capsys, *args: str) -> tuple[int, str, str]:
+    from vfo_rt.cli import main
+
+    rc = main(["plan", *args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_plan_reports_the_prediction_and_the_corridor(capsys, tmp_path):
+    import json
+
+    from vfo_rt.mission.files import write_mission_file
+
+    f = tmp_path / "square.waypoints"
+    write_mission_file(f, square_mission())
+    rc, out, _ = _plan_cli(capsys, str(f), "--json", "--param", "VFO_WMAX=2")
+    assert rc == 0
+    off = json.loads(out)["prediction"]
+    assert off["max_dev_m"] > 0.5 and off["complete"] and len(off["path_x_m"]) > 10
+    rc, out, _ = _plan_cli(capsys, str(f), "--json", "--param", "VFO_WMAX=2",
+                           "--corridor", "0.25", "--auto-eta")
+    on = json.loads(out)
+    assert rc == 0 and on["prediction"]["max_dev_m"] <= 0.25
+    assert on["prediction"]["path_length_m"] < off["path_length_m"]
+    assert any(w["eta"] != 3.5 for w in on["waypoints"]) and on["notes"]
+    rc, out, _ = _plan_cli(capsys, str(f), "--corridor", "0.25")
+    assert rc == 0 and "largest distance from the segments" in out
+    rc, _, err = _plan_cli(capsys, str(f), "--corridor", "0.001")
+    assert rc == 2 and "corridor 0.001 m cannot be kept" in err
+
+
+def test_plan_geojson_needs_an_origin_for_a_local_mission(capsys, tmp_path):
+    import json
+
+    out_f = tmp_path / "path.geojson"
+    rc, _, err = _plan_cli(capsys, "simA", "--geojson", str(out_f))
+    assert rc == 2 and "--origin" in err and not out_f.exists()
+    rc, _, _ = _plan_cli(capsys, "simA", "--geojson", str(out_f), "--origin", "52.0,21.0")
+    assert rc == 0
+    gj = json.loads(out_f.read_text())
+    line = gj["features"][0]["geometry"]
+    assert line["type"] == "LineString" and len(line["coordinates"]) > 10
+    lon, lat = line["coordinates"][0]
+    assert abs(lat - 52.0) < 1e-3 and abs(lon - 21.0) < 1e-3  # metres from the origin
+    assert [f["properties"]["name"] for f in gj["features"][1:]] == [f"WP{i}" for i in range(1, 6)]

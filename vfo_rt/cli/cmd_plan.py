@@ -6,15 +6,18 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from vfo_rt.cli.sim_plant import add_plant_options, make_plant
 from vfo_rt.core.controller import LIMIT_NAMES, PROFILES
+from vfo_rt.core.geo import ned_to_latlon, valid_origin
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.simulation import simulate
 from vfo_rt.core.vfo import ControllerConfig, Limits
-from vfo_rt.mavlink.params import PARAM_DEFS
+from vfo_rt.mavlink.mission_plan import Prepared, prepare_mission, wp_name
+from vfo_rt.mavlink.params import PARAM_DEFS, ParamStore, Value
 from vfo_rt.mission.files import MissionFileError, read_mission_file, resolve_mission
 from vfo_rt.mission.route import (
     CMD_WAYPOINT,
@@ -153,38 +156,134 @@ def _fail_load(args: argparse.Namespace, exc: Exception) -> int:
     return _fail(str(exc))
 
 
+def _origin(text: str) -> tuple[float, float]:
+    try:
+        lat, lon = (float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON, got {text!r}") from None
+    if not valid_origin(lat, lon):
+        raise argparse.ArgumentTypeError(f"not a usable latitude, longitude: {text!r}")
+    return lat, lon
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
+
+
+def plan_values(args: argparse.Namespace) -> dict[str, Value]:
+    """The service's parameter defaults, with the method options and --param on top: what
+    the service would plan the mission with."""
+    store = ParamStore()
+    for name, v in (("VFO_KP", args.kp), ("VFO_ETA", args.eta), ("WP_SPEED", args.u2),
+                    ("WP_RADIUS", args.eps), ("VFO_MAX_DIST", args.max_dist),
+                    ("VFO_CORRIDOR", args.corridor), ("VFO_AUTO_ETA", int(args.auto_eta)),
+                    *args.param):
+        ok, why = store.check(name, v)
+        if not ok:
+            raise ValueError(f"{name}: {why}")
+        store.set(name, v)
+    return store.snapshot()
+
+
+def _prediction_json(prep: Prepared) -> dict[str, Any] | None:
+    pr = prep.prediction
+    return None if pr is None else {**asdict(pr), "length_ratio": pr.length_ratio}
+
+
+def geojson(prep: Prepared, origin: tuple[float, float]) -> dict[str, Any]:
+    """The predicted path as a LineString and the way-points as Points, in lon/lat."""
+    pr, p = prep.prediction, prep.route.plan
+    assert pr is not None and p is not None
+
+    def lonlat(x: float, y: float) -> list[float]:
+        lat, lon = ned_to_latlon(x, y, origin[0], origin[1])
+        return [round(lon, 8), round(lat, 8)]
+
+    feats: list[dict[str, Any]] = [{
+        "type": "Feature", "properties": {"name": "predicted path",
+                                          "duration_s": pr.duration_s,
+                                          "max_dev_m": pr.max_dev_m},
+        "geometry": {"type": "LineString",
+                     "coordinates": [lonlat(x, y) for x, y in zip(pr.path_x_m, pr.path_y_m)]}}]
+    for i, w in enumerate(p.waypoints, start=1):
+        feats.append({"type": "Feature", "properties": {"name": f"WP{w.seq}", "index": i},
+                      "geometry": {"type": "Point", "coordinates": lonlat(w.x_m, w.y_m)}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     try:
-        route, _start = load_route(args)
-    except (OSError, MissionFileError, RouteError, VfoInputError) as exc:
+        path = resolve_mission(args.mission)
+        items = read_mission_file(path)
+        values = plan_values(args)
+        origin = args.origin
+        home = items[0] if items else None
+        is_global = any(it.is_global for it in items[1:])
+        if args.geojson and not is_global and origin is None:
+            return _fail("--geojson: a local-frame mission needs --origin LAT,LON")
+        if origin is None and home is not None and home.is_global and is_global:
+            origin = (home.x, home.y)  # as build_route does: home stands in for the origin
+        prep = prepare_mission(items, values, origin, args.start)
+        if prep.route.plan is None:
+            raise RouteError(None, 0, "the mission has no way-points")
+    except (OSError, MissionFileError, RouteError, VfoInputError, ValueError) as exc:
         return _fail_load(args, exc)
-    p = route.plan
-    assert p is not None
+    route, p, pr = prep.route, prep.route.plan, prep.prediction
     rows = []
     for i, (w, th, t_hat) in enumerate(zip(p.waypoints, p.theta_rad, p.t_hat_s, strict=True), 1):
         rows.append({
             "index": i, "seq": w.seq, "x_m": w.x_m, "y_m": w.y_m, "theta_rad": th,
             "planned": i < p.n, "direction": "forward" if w.sgn > 0 else "backward",
-            "eps_m": w.eps_m, "u2_mps": w.u2_mps, "t_hat_s": t_hat,
+            "eps_m": w.eps_m, "u2_mps": w.u2_mps, "t_hat_s": t_hat, "eta": p.eta_of(i),
         })  # fmt: skip
     if args.json:
         print(json.dumps({"waypoints": rows, "predicted_duration_s": p.predicted_duration_s,
-                          "kp": p.kp, "eta": p.eta}, indent=2))
+                          "kp": p.kp, "eta": p.eta, "start_pose": prep.start_pose,
+                          "prediction": _prediction_json(prep), "notes": list(prep.notes)},
+                         indent=2))
     else:
         print(f"{'wp':>3} {'seq':>4} {'x_m':>9} {'y_m':>9} {'theta_rad':>10}  {'kind':8} "
-              f"{'dir':>8} {'T_hat_s':>8}")
+              f"{'dir':>8} {'eta':>6} {'T_hat_s':>8}")
         for r in rows:
             t_hat = "-" if r["t_hat_s"] is None else f"{r['t_hat_s']:.1f}"
             kind = "planned" if r["planned"] else "given"
             print(f"{r['index']:>3} {r['seq']:>4} {r['x_m']:>9.3f} {r['y_m']:>9.3f} "
-                  f"{r['theta_rad']:>10.3f}  {kind:8} {r['direction']:>8} {t_hat:>8}")
+                  f"{r['theta_rad']:>10.3f}  {kind:8} {r['direction']:>8} {r['eta']:>6.3g} "
+                  f"{t_hat:>8}")
         d = p.predicted_duration_s
-        print(f"predicted duration (sum of bounds (44), gamma=0): "
-              f"{'-' if d is None else f'{d:.1f} s'}")
+        print(f"bound (44), gamma=0: {'-' if d is None else f'{d:.1f} s'}")
+        if pr is not None:
+            x, y = pr.max_dev_xy_m
+            print(f"predicted ({prep.rate_hz:g} Hz, from {prep.start_pose[1]:.2f}, "
+                  f"{prep.start_pose[2]:.2f}): {pr.duration_s:.1f} s, "
+                  f"{'complete' if pr.complete else 'NOT complete'}, every way-point "
+                  f"{'passed' if pr.all_within_eps else 'NOT passed'}")
+            print(f"path {pr.path_length_m:.2f} m against {pr.polyline_length_m:.2f} m of "
+                  f"straight segments ({100 * (pr.length_ratio - 1):+.1f} %)")
+            print(f"largest distance from the segments {pr.max_dev_m:.3f} m at ({x:.2f}, "
+                  f"{y:.2f}), t {pr.max_dev_t_s:.1f} s, toward "
+                  f"{wp_name(route, pr.max_dev_segment)}")
+            print(f"largest |u1| {pr.max_abs_u1_radps:.2f} rad/s, |u2| {pr.max_abs_u2_mps:.2f} "
+                  f"m/s; final errors {pr.final_position_error_m:.4f} m, "
+                  f"{pr.final_orientation_error_rad:.2e} rad")
+        for note in prep.notes:
+            print(note)
+    if args.geojson:
+        assert origin is not None
+        Path(args.geojson).write_text(json.dumps(geojson(prep, origin)))
+        print(f"wrote {args.geojson}", file=sys.stderr)
     if getattr(args, "plot", None):
         from vfo_rt.cli.plots import plot_plan
 
-        plot_plan(p, args.plot, north_up=north_up(args.axes, route))
+        plot_plan(p, args.plot, north_up=north_up(args.axes, route),
+                  predicted_xy=None if pr is None else (pr.path_x_m, pr.path_y_m),
+                  corridor_m=float(values["VFO_CORRIDOR"]))
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
@@ -262,7 +361,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("mission", help="mission file (.waypoints or .plan), or simA / simB")
     add_method_options(p)
     p.add_argument("--json", action="store_true", help="machine-readable output")
-    p.add_argument("--plot", metavar="PNG", help="also draw the plan (needs matplotlib)")
+    p.add_argument("--plot", metavar="PNG", help="also draw the plan, the predicted path and "
+                   "the corridor (needs matplotlib)")
+    p.add_argument("--corridor", type=float, default=0.0, metavar="M",
+                   help="keep the predicted path this close to the segments, m (VFO_CORRIDOR)")
+    p.add_argument("--auto-eta", action="store_true",
+                   help="choose eta per segment from predicted paths (VFO_AUTO_ETA 1)")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="any service parameter, e.g. VFO_WMAX=2 (repeatable)")
+    p.add_argument("--geojson", metavar="OUT", help="write the predicted path and way-points "
+                   "as GeoJSON (lon/lat; a local mission needs --origin)")
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON",
+                   help="latitude/longitude of the local origin (global missions: home)")
     add_axes_option(p)
     p.set_defaults(func=cmd_plan)
 

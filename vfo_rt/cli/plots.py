@@ -242,12 +242,54 @@ def _save(fig: Any, path: str | Path) -> None:
 # --- figures ----------------------------------------------------------------------------------
 
 
-def plot_plan(plan: Plan, path: str | Path, north_up: bool = False) -> None:
-    """Way-points, straight segments and orientations (Figs. 4-5 without a path)."""
+def _draw_corridor(ax: Any, plan: Plan, corridor_m: float, north_up: bool) -> None:
+    """The band within corridor_m of the polyline: a disc at each vertex and a rectangle along
+    each segment, filled (their union is the band)."""
+    from matplotlib.patches import Circle, Polygon
+
+    xy = _axes(north_up)
+    pts = [w for w in ((plan.start_xy,) if plan.start_xy else ())]
+    pts += [(w.x_m, w.y_m) for w in plan.waypoints]
+    style = {"facecolor": "tab:green", "alpha": 0.12, "edgecolor": "none"}
+    for k, (x, y) in enumerate(pts):
+        ax.add_patch(Circle(xy(x, y), corridor_m, **style,
+                            label=f"corridor {corridor_m:g} m" if k == 0 else None))
+    for (ax_, ay), (bx, by) in zip(pts, pts[1:]):
+        d = math.hypot(bx - ax_, by - ay)
+        if d == 0.0:
+            continue
+        nx, ny = -(by - ay) / d * corridor_m, (bx - ax_) / d * corridor_m
+        quad = [(ax_ + nx, ay + ny), (bx + nx, by + ny), (bx - nx, by - ny), (ax_ - nx, ay - ny)]
+        ax.add_patch(Polygon([xy(x, y) for x, y in quad], closed=True, **style))
+
+
+def plot_plan(plan: Plan, path: str | Path, north_up: bool = False,
+              predicted_xy: tuple[Sequence[float], Sequence[float]] | None = None,
+              corridor_m: float = 0.0,
+              fence_shapes: Sequence[Sequence[tuple[float, float]]] = (),
+              title: str | None = None) -> None:
+    """Way-points, straight segments and orientations (Figs. 4-5 without a path); with
+    `predicted_xy` the predicted path, with corridor_m > 0 the corridor band around the
+    polyline, and `fence_shapes` (closed polylines of (x north, y east) in local metres, e.g.
+    a geofence's polygons and circles as polygons) drawn as outlines."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_path(ax, plan, None, north_up)
-    ax.set_title(f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={plan.eta:g}", fontsize=10)
+    xy = _axes(north_up)
+    if corridor_m > 0.0:
+        _draw_corridor(ax, plan, corridor_m, north_up)
+    for k, shape in enumerate(fence_shapes):
+        pts = [xy(x, y) for x, y in shape]
+        if pts:
+            pts.append(pts[0])
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "-", color="tab:orange", lw=1.2,
+                    label="fence" if k == 0 else None)
+    trace = None
+    if predicted_xy is not None:
+        trace = {"x": list(predicted_xy[0]), "y": list(predicted_xy[1])}
+    _draw_path(ax, plan, trace, north_up)
+    etas = "per segment" if plan.etas is not None else f"{plan.eta:g}"
+    ax.set_title(title or f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={etas}",
+                 fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 
