@@ -110,7 +110,7 @@ def point_distances(
     if vx.size == 0:
         raise ValueError("the polyline has no vertex")
     if vx.size == 1:
-        return np.hypot(px[:, 0] - vx[0], py[:, 0] - vy[0])
+        return np.asarray(np.hypot(px[:, 0] - vx[0], py[:, 0] - vy[0]))
     ax, ay = vx[:-1][None, :], vy[:-1][None, :]
     dx, dy = (vx[1:] - vx[:-1])[None, :], (vy[1:] - vy[:-1])[None, :]
     dd = dx * dx + dy * dy
