@@ -31,7 +31,7 @@ from vfo_rt.core.plant import Plant
 from vfo_rt.core.prediction import Prediction, SegmentStats, predict_segments
 from vfo_rt.core.vfo import ControllerConfig
 
-CANDIDATES = (1.0, 0.5, 0.25, 0.12, 0.06)  # x VFO_ETA, tried by choose_etas
+CANDIDATES = (1.0, 0.5, 0.25, 0.12)  # x VFO_ETA, tried by choose_etas
 LENGTH_TIE = 0.005  # paths within 0.5 % of the shortest count as equal: the fastest wins
 TARGET = 0.85  # shape to this fraction of the corridor (margin for the plant model)
 ETA_MIN_FRACTION = 0.005  # eta never below this x kp
@@ -107,7 +107,9 @@ def choose_etas(plan: Plan, run: _Predictor, corridor_m: float
     if len(set(best_f)) > 1:
         mixed = with_etas(plan, [plan.eta * CANDIDATES[c] for c in best_f])
         cands.append((mixed, *run(mixed)))
-    ok = [c for c in cands if _admissible(c[1], corridor_m)] or \
+    # Inside TARGET x corridor: no corridor rounds are needed after the choice.
+    ok = [c for c in cands if _admissible(c[1], TARGET * corridor_m)] or \
+         [c for c in cands if _admissible(c[1], corridor_m)] or \
          [c for c in cands if c[1].complete and c[1].all_within_eps] or cands
     best = ok[0]
     for c in ok[1:]:
