@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             g = lambda k, r=r: float(r.get(k, math.nan))  # noqa: E731
             line = (f"{name:10} {g('off_pdev'):8.3f} {g('corridor_pdev'):5.3f}/"
                     f"{g('corridor_ddev'):6.3f} {g('auto_pdev'):6.3f}/{g('auto_ddev'):6.3f} "
-                    f"{str(r.get('corridor_ok', '-'))[0]}/{str(r.get('auto_ok', '-'))[0]:>8} "
+                    f"{str(r.get('corridor_ok', '-'))[0] + '/' + str(r.get('auto_ok', '-'))[0]:>10} "
                     f"{g('corridor_' + key_t) / g('off_' + key_t):9.3f} "
                     f"{g('auto_' + key_t) / g('off_' + key_t):10.3f} "
                     f"{g('auto_plen') / g('corridor_plen'):12.3f}")
