@@ -77,8 +77,18 @@ def drive(items: list[MissionItem], vals: dict[str, float], plant: str, workdir:
             gcs.close()
     with open(traj_f) as f:
         rows = [tuple(float(v) for v in r) for r in csv.reader(f) if r and r[0][0] != "t"]
+    return rows, arrival_time(rows) if done and t_end == t_end else math.nan
+
+
+def arrival_time(rows: list[tuple[float, ...]], pos_m: float = 0.002, yaw_rad: float = 0.005
+                 ) -> float:
+    """From the first commanded motion to the last time the true pose was away from where it
+    came to rest (position pos_m, yaw yaw_rad): vehicle time, whatever the wall clock did."""
     moving = next((r[0] for r in rows if abs(r[5]) > 0.0 or abs(r[4]) > 0.0), math.nan)
-    return rows, (t_end - moving) if done else math.nan
+    _t, th, x, y = rows[-1][:4]
+    away = [r[0] for r in rows
+            if math.hypot(r[2] - x, r[3] - y) > pos_m or abs(r[1] - th) > yaw_rad]
+    return (away[-1] if away else rows[-1][0]) - moving
 
 
 def driven_metrics(rows: list[tuple[float, ...]], items: list[MissionItem]
