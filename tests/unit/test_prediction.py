@@ -199,3 +199,25 @@ def test_plan_geojson_needs_an_origin_for_a_local_mission(capsys, tmp_path):
     lon, lat = line["coordinates"][0]
     assert abs(lat - 52.0) < 1e-3 and abs(lon - 21.0) < 1e-3  # metres from the origin
     assert [f["properties"]["name"] for f in gj["features"][1:]] == [f"WP{i}" for i in range(1, 6)]
+
+
+def test_plan_geojson_of_a_global_mission_is_about_its_home(capsys, tmp_path):
+    import json
+    from dataclasses import replace
+
+    from vfo_rt.core.geo import ned_to_latlon
+    from vfo_rt.mission.files import write_mission_file
+
+    rows = []
+    for it in sim_a():  # simA moved to latitude/longitude, home at (52, 21)
+        lat, lon = ned_to_latlon(it.x + 4.0, it.y - 3.5, 52.0, 21.0)
+        rows.append(replace(it, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, x=lat, y=lon))
+    f, out_f = tmp_path / "g.waypoints", tmp_path / "g.geojson"
+    write_mission_file(f, rows)
+    rc, _, _ = _plan_cli(capsys, str(f), "--geojson", str(out_f))
+    assert rc == 0
+    feats = json.loads(out_f.read_text())["features"]
+    assert feats[0]["geometry"]["coordinates"][0] == pytest.approx([21.0, 52.0], abs=1e-7)
+    last = feats[-1]["geometry"]["coordinates"]  # WP5 at (1.5, 1.5) local = (5.5, -2) from home
+    lat, lon = ned_to_latlon(5.5, -2.0, 52.0, 21.0)
+    assert last == pytest.approx([lon, lat], abs=1e-7)
