@@ -221,3 +221,15 @@ def test_plan_geojson_of_a_global_mission_is_about_its_home(capsys, tmp_path):
     last = feats[-1]["geometry"]["coordinates"]  # WP5 at (1.5, 1.5) local = (5.5, -2) from home
     lat, lon = ned_to_latlon(5.5, -2.0, 52.0, 21.0)
     assert last == pytest.approx([lon, lat], abs=1e-7)
+
+
+def test_a_limit_change_re_plans_a_shaped_mission():
+    r = Rig()
+    r.tick(5)
+    r.set_param("VFO_CORRIDOR", 0.25)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    before = r.svc.route
+    mark = len(r.got)
+    r.set_param("VFO_WMAX", 1.0)
+    assert r.svc.route is not before and "Re-planned after VFO_WMAX change" in r.texts(mark)
+    assert r.svc._prepared.prediction.max_abs_u1_radps <= 1.0 + 1e-9

@@ -246,6 +246,8 @@ class Service(Pilot):
                 self._replan(f"{name} change")
             elif name in CONTROLLER_PARAMS and self.ctl is not None:
                 self.ctl.set_config(self._controller_config())
+                if self.params.get("VFO_CORRIDOR") > 0 or self.params.get("VFO_AUTO_ETA"):
+                    self._replan(f"{name} change")  # shaped with the old limits and lag
         except Exception as exc:  # the value is stored already; say it is not in use
             self.counters.exceptions += 1
             log.exception("applying %s", name)
