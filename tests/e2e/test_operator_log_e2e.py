@@ -66,7 +66,9 @@ def test_a_whole_session_tells_its_story():
 
     # In the order they happened, each once where it must be once.
     k = first(r"INFO +vfo_rt\.io\.links: link tcp:127\.0\.0\.1:\d+: connected$")
-    k = first(r"INFO +vfo_rt\.status: Mission: 5 WP, predicted [\d.]+ s$", k)
+    k = first(r"INFO +vfo_rt\.status: Mission: 5 WP, predicted [\d.]+ s, path [\d.]+ m "
+              r"[+-]\d+%$", k)
+    k = first(r"INFO +vfo_rt\.status: max [\d.]+ m off at WP\d, \|w\|<=[\d.]+ rad/s$", k)
     k = first(r"ERROR +vfo_rt\.status: Mission rejected: item 2: way-point 10\.0 km from home, "
               r"over the 5\.0 km limit \(VFO_MAX_DIST\)$", k)
     k = first(r"vfo_rt\.state: arming: disarmed -> arming \(arm\)$", k)
