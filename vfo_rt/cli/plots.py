@@ -97,11 +97,12 @@ def draw_plan(ax: Any, plan: Plan, arrow_m: float | None = None, north_up: bool 
                     fontsize=8)
 
 
-def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None, north_up: bool = False) -> None:
+def _draw_path(ax: Any, plan: Plan | None, trace: Trace | None, north_up: bool = False,
+               path_label: str = "path") -> None:
     xy = _axes(north_up)
     if trace and trace.get("x"):
         hs, vs = zip(*(xy(x, y) for x, y in zip(trace["x"], trace["y"], strict=True)))
-        ax.plot(hs, vs, "-", color="k", lw=1.2, label="path")
+        ax.plot(hs, vs, "-", color="k", lw=1.2, label=path_label)
         th = trace.get("theta")
         if th:  # a few heading marks along the path, like the robot sketches of Figs. 4-5
             L = 0.05 * _extent(plan, trace)
@@ -286,7 +287,7 @@ def plot_plan(plan: Plan, path: str | Path, north_up: bool = False,
     trace = None
     if predicted_xy is not None:
         trace = {"x": list(predicted_xy[0]), "y": list(predicted_xy[1])}
-    _draw_path(ax, plan, trace, north_up)
+    _draw_path(ax, plan, trace, north_up, path_label="predicted path")
     etas = "per segment" if plan.etas is not None else f"{plan.eta:g}"
     ax.set_title(title or f"VFO plan: {plan.n} way-points, kp={plan.kp:g}, eta={etas}",
                  fontsize=10)
