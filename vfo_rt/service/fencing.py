@@ -18,17 +18,15 @@ inside, clear the fence, or set FENCE_ENABLE 0.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from vfo_rt.core.geo import latlon_to_ned, valid_origin
-from vfo_rt.core.simulation import simulate
 from vfo_rt.core.vfo import ControllerConfig
 from vfo_rt.mavlink.firmware_side import FirmwareSide
+from vfo_rt.mavlink.mission_plan import Prepared
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, statustext
@@ -41,15 +39,14 @@ FENCE_TYPE = mav.MAV_MISSION_TYPE_FENCE
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
 
 
-def predicted_path_xy(route: Route, config: ControllerConfig,
-                      start_pose: tuple[float, float, float],
-                      rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Where the rover is predicted to drive (x north, y east, m, every control period).
-    Until issue 15's path prediction is merged this is the offline closed loop itself."""
-    if route.plan is None:
+def predicted_path_xy(prep: Prepared | None) -> tuple[np.ndarray, np.ndarray]:
+    """Where the rover is predicted to drive (x north, y east, m): the prediction's path,
+    kept at up to MAX_PATH_POINTS points (a chord of a few control periods: the curve between
+    two of them bulges less than about 1 cm at the turn rates the limits allow)."""
+    if prep is None or prep.prediction is None:
         return np.empty(0), np.empty(0)
-    r = simulate(route.plan, config, start_pose, rate_hz, record=True)
-    return np.asarray(r.trace["x"]), np.asarray(r.trace["y"])
+    pr = prep.prediction
+    return np.asarray(pr.path_x_m), np.asarray(pr.path_y_m)
 
 
 class Fencing:
@@ -66,6 +63,7 @@ class Fencing:
     _controller_config: Callable[[], ControllerConfig]
     _stop: Callable[[Event, str], None]
     _event: Callable[..., None]
+    _active_prepared: Callable[..., Prepared | None]
 
     def _init_fencing(self) -> None:
         self.fence = Fence()
@@ -91,34 +89,16 @@ class Fencing:
                 origin = (home.x, home.y)
         return origin
 
-    def _start_pose(self, route: Route) -> tuple[float, float, float]:
-        """The measured pose; without odometry (e.g. restoring at start) the mission's home
-        row, facing its first way-point, as ArduPilot's home is where the vehicle was."""
-        o = self.fw.odom
-        if o is not None:
-            return (o.theta_rad, o.x_m, o.y_m)
-        home = route.items[0]
-        x = y = 0.0
-        origin = self._fence_origin()
-        if home.frame == mav.MAV_FRAME_LOCAL_NED:
-            x, y = home.x, home.y
-        elif home.is_global and origin is not None and valid_origin(home.x, home.y):
-            x, y = latlon_to_ned(home.x, home.y, *origin)
-        assert route.plan is not None
-        w = route.plan.waypoints[0]
-        return (math.atan2(w.y_m - y, w.x_m - x), x, y)
-
-    def _path_breach(self, route: Route, fence: Fence) -> Any:
-        if fence.empty or route.plan is None or not self.fence_enabled:
+    def _path_breach(self, prep: Prepared | None, fence: Fence) -> Any:
+        if fence.empty or prep is None or not self.fence_enabled:
             return None
-        xs, ys = predicted_path_xy(route, self._controller_config(), self._start_pose(route),
-                                   self.rate_hz)
+        xs, ys = predicted_path_xy(prep)
         return fence.path_breach(xs, ys)
 
     # ---- the checks -----------------------------------------------------------------------
-    def _fence_check_route(self, route: Route) -> None:
-        """Refuse (MissionRejected) a route whose predicted path leaves the fence."""
-        breach = self._path_breach(route, self.fence)
+    def _fence_check(self, prep: Prepared) -> None:
+        """Refuse (MissionRejected) a planned mission whose predicted path leaves the fence."""
+        breach = self._path_breach(prep, self.fence)
         if breach is not None:
             raise MissionRejected(mav.MAV_MISSION_INVALID, breach.describe("predicted path"))
 
@@ -131,7 +111,7 @@ class Fencing:
     def _validate_fence(self, items: list[MissionItem]) -> Fence:
         fence = self._build_fence(items)
         if self.route is not None:
-            breach = self._path_breach(self.route, fence)
+            breach = self._path_breach(self._active_prepared(), fence)
             if breach is not None:
                 raise MissionRejected(mav.MAV_MISSION_INVALID,
                                       breach.describe("the mission's predicted path"))
@@ -181,7 +161,7 @@ class Fencing:
         parameters): say if the mission's predicted path now leaves the fence. It is not
         undone; the fence job stops the rover where a breach happens."""
         if self.fence_enabled and self.route is not None:
-            breach = self._path_breach(self.route, self.fence)
+            breach = self._path_breach(self._active_prepared(fresh=True), self.fence)
             if breach is not None:
                 self._outbox += statustext(
                     SEV_WARN, f"{why}, but the mission's {breach.describe('predicted path')}")

@@ -30,11 +30,12 @@ from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
+from vfo_rt.mavlink.mission_plan import Prepared, prediction_texts, prepare_mission
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
-from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
+from vfo_rt.mission.route import Route, RouteError
 from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
 from vfo_rt.service.fencing import Fencing
 from vfo_rt.service.oplog import log_protocol
@@ -78,6 +79,7 @@ class Pilot(Fencing):
         self._mission_dirty = False
         self._stepped_seq = -1
         self._reported_passes = 0
+        self._prepared: Prepared | None = None  # the last mission planned, with its prediction
         self._init_fencing()
 
     # ---- the driving state, read --------------------------------------------------------
@@ -357,25 +359,40 @@ class Pilot(Fencing):
         }) + "\n")
 
     # ---- the mission ---------------------------------------------------------------------
-    def _route_settings(self) -> RouteSettings:
-        p = self.params.get
-        return RouteSettings(kp=float(p("VFO_KP")), eta=float(p("VFO_ETA")),
-                             u2_mps=float(p("WP_SPEED")), eps_m=float(p("WP_RADIUS")),
-                             max_dist_m=float(p("VFO_MAX_DIST")))
-
     def _controller_config(self) -> ControllerConfig:
         return controller_config(self.params.snapshot())
 
     def _validate_mission(self, items: list[MissionItem]) -> Route:
-        start = (self.fw.odom.x_m, self.fw.odom.y_m) if self.fw.odom else None
+        """Plan, shape and predict (mission_plan.prepare_mission) from the current pose, or
+        home when the firmware has not told it; the upload report comes from the prediction."""
+        odom = self.fw.odom
+        start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
         # Before the firmware tells its origin, the one the mission was planned with stands in.
         origin = self.fw.origin_latlon or self.saved_origin
         try:
-            route = build_route(items, self._route_settings(), origin, start)
+            prep = prepare_mission(items, self.params.snapshot(), origin, start)
         except RouteError as exc:
             raise MissionRejected(exc.result, exc.message, exc.seq) from exc
-        self._fence_check_route(route)  # its predicted path must stay inside the fence
-        return route
+        self._fence_check(prep)  # its predicted path must stay inside the fence
+        self._prepared = prep
+        return prep.route
+
+    def _active_prepared(self, fresh: bool = False) -> Prepared | None:
+        """The active mission's plan and prediction; fresh (or none kept for it): planned
+        again with the current parameters, without installing anything. None: no mission, or
+        it no longer plans."""
+        if self.route is None or self.route.plan is None:
+            return None
+        prep = self._prepared
+        if fresh or prep is None or prep.route is not self.route:
+            odom = self.fw.odom
+            start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
+            try:
+                prep = prepare_mission(self.route.items, self.params.snapshot(),
+                                       self.fw.origin_latlon or self.saved_origin, start)
+            except RouteError:
+                return None
+        return prep
 
     def _replace_mission(self, items: list[MissionItem], route: Route) -> int | None:
         """A complete, accepted upload: swap atomically. Under way, driving continues toward
@@ -387,10 +404,8 @@ class Pilot(Fencing):
             seg = route.segment_of_seq(max(self.missions.current_seq, 1)) or route.plan.n
         self._install_route(route, seg, keep=keep)
         self._mission_dirty = True
-        n = route.n_waypoints
-        d = route.plan.predicted_duration_s if route.plan else None
-        text = f"Mission: {n} WP" + (f", predicted {d:.1f} s" if d is not None else "")
-        self._outbox += statustext(SEV_INFO, text)
+        for text in self._prediction_texts(route):
+            self._outbox += statustext(SEV_INFO, text)
         # the mission server makes this item current
         return route.plan.waypoints[seg - 1].seq if route.plan is not None else None
 
@@ -431,6 +446,14 @@ class Pilot(Fencing):
             route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
         self._install_route(route, seg, keep=keep)
         self._outbox += statustext(SEV_INFO, f"Re-planned after {why}")
+        for text in self._prediction_texts(route)[1:]:
+            self._outbox += statustext(SEV_INFO, text)
+
+    def _prediction_texts(self, route: Route) -> list[str]:
+        prep = self._prepared
+        if prep is not None and prep.route is route:
+            return prediction_texts(prep)
+        return [f"Mission: {route.n_waypoints} WP"]
 
     def _on_set_current_msg(self, seq: int) -> bool:
         return self.set_mission_current(seq)[0] == ACCEPTED

@@ -44,7 +44,8 @@ from vfo_rt.service.streams import Streams
 log = logging.getLogger("vfo_rt.service.service")
 
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
-ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS"})  # change -> re-plan
+ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS",  # change -> re-plan
+                          "VFO_CORRIDOR", "VFO_AUTO_ETA"})
 CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
                                "VFO_WMAX", "VFO_VMAX", "VFO_TRACK_W", "VFO_WHEEL_MAX",
                                "VFO_LAG_TAU", "VFO_SETTLE_T", "VFO_SETTLE_V", "VFO_SETTLE_W",
@@ -263,7 +264,10 @@ class Service(Pilot):
                 self._replan(f"{name} change")
             elif name in CONTROLLER_PARAMS and self.ctl is not None:
                 self.ctl.set_config(self._controller_config())
-                self._fence_recheck(f"{name} set")
+                if self.params.get("VFO_CORRIDOR") > 0 or self.params.get("VFO_AUTO_ETA"):
+                    self._replan(f"{name} change")  # shaped with the old limits and lag
+                else:  # (a re-plan checks the fence itself)
+                    self._fence_recheck(f"{name} set")
         except Exception as exc:  # the value is stored already; say it is not in use
             self.counters.exceptions += 1
             log.exception("applying %s", name)
