@@ -12,9 +12,10 @@ import pytest
 from vfo_rt.cli import main
 from vfo_rt.cli.cmd_evaluate import UsageError, grid_points, parse_grid
 from vfo_rt.cli.eval_jobs import Run, execute, plant_defaults, run_seed, start_pose
-from vfo_rt.cli.eval_plan import prepare_mission
-from vfo_rt.core.evaluation import path_length_m, polyline_deviation, run_metrics
+from vfo_rt.core.evaluation import path_length_m, run_metrics
+from vfo_rt.core.prediction import polyline_deviation
 from vfo_rt.core.simulation import simulate
+from vfo_rt.mavlink.mission_plan import prepare_mission
 from vfo_rt.mavlink.params import PARAM_DEFS
 from vfo_rt.mission.files import builtin_mission, read_mission_file
 from vfo_rt.testing.mission_set import local_mission

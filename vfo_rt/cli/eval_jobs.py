@@ -20,11 +20,11 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
-from vfo_rt.cli.eval_plan import prepare_mission  # the one line the merge swaps
 from vfo_rt.cli.sim_plant import add_plant_options, make_plant
 from vfo_rt.core.evaluation import run_metrics
 from vfo_rt.core.planner import VfoInputError
 from vfo_rt.core.sim import simulate  # the compiled simulator when it is built
+from vfo_rt.mavlink.mission_plan import prepare_mission
 from vfo_rt.mavlink.params import Value
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import RouteError
@@ -77,7 +77,9 @@ def run_one(items: Sequence[MissionItem], values: Mapping[str, Value],
     """One run's metrics (METRIC_KEYS) and `error` ("" or the refusal)."""
     start = start_pose(items)
     try:
-        prep = prepare_mission(items, values, None, start)
+        prep = prepare_mission(items, values, None, start, predict=False)
+        if prep.route.plan is None:
+            raise RouteError(None, 0, "the mission has no way-points")
         plant, sensor = make_plant(argparse.Namespace(**{**plant_opts, "seed": seed}), start)
     except (RouteError, VfoInputError, ValueError) as exc:
         text = exc.refusal if isinstance(exc, RouteError) else str(exc)

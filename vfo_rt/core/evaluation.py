@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vfo_rt.core.planner import Plan
+from vfo_rt.core.prediction import polyline_deviation
 from vfo_rt.core.simulation import SimResult
 
 
@@ -33,44 +34,6 @@ class RunMetrics:
     max_abs_u2_mps: float
     final_position_error_m: float
     final_orientation_error_rad: float
-
-
-def polyline_deviation(
-    xs_m: Sequence[float] | np.ndarray, ys_m: Sequence[float] | np.ndarray,
-    poly_x_m: Sequence[float], poly_y_m: Sequence[float],
-) -> tuple[float, int]:
-    """(largest distance of a path point from the polyline, index of that point): each
-    point's distance is the smallest over the polyline's segments."""
-    x = np.asarray(xs_m, dtype=np.float64)
-    y = np.asarray(ys_m, dtype=np.float64)
-    if x.shape[0] == 0:
-        return 0.0, 0
-    # One segment at a time over the whole path, in place: a points x segments array would
-    # be several times slower (its temporaries leave the cache).
-    best = np.full(x.shape, np.inf)
-    ex, ey, t = np.empty_like(x), np.empty_like(x), np.empty_like(x)
-    vx = [float(v) for v in poly_x_m]
-    vy = [float(v) for v in poly_y_m]
-    if len(vx) == 1:  # a single point: a segment of length 0
-        vx, vy = vx * 2, vy * 2
-    for k in range(len(vx) - 1):
-        x0, y0, x1, y1 = vx[k], vy[k], vx[k + 1], vy[k + 1]
-        dx, dy = x1 - x0, y1 - y0
-        ll = dx * dx + dy * dy
-        np.subtract(x, x0, out=ex)
-        np.subtract(y, y0, out=ey)
-        if ll > 0.0:  # else a point: the distance to it
-            np.multiply(ex, dx, out=t)
-            t += ey * dy
-            t /= ll
-            np.clip(t, 0.0, 1.0, out=t)
-            ex -= t * dx
-            ey -= t * dy
-        np.multiply(ex, ex, out=ex)
-        ex += ey * ey
-        np.minimum(best, ex, out=best)
-    i = int(np.argmax(best))
-    return math.sqrt(float(best[i])), i
 
 
 def path_length_m(xs_m: Sequence[float] | np.ndarray, ys_m: Sequence[float] | np.ndarray

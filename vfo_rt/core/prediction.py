@@ -103,22 +103,35 @@ def point_distances(
     poly_y_m: Sequence[float] | np.ndarray,
 ) -> np.ndarray:
     """Distance of every point to the polyline (min over its segments), as an array."""
-    px = np.asarray(xs_m, dtype=float)[:, None]
-    py = np.asarray(ys_m, dtype=float)[:, None]
-    vx = np.asarray(poly_x_m, dtype=float)
-    vy = np.asarray(poly_y_m, dtype=float)
-    if vx.size == 0:
+    x = np.asarray(xs_m, dtype=np.float64)
+    y = np.asarray(ys_m, dtype=np.float64)
+    vx = [float(v) for v in poly_x_m]
+    vy = [float(v) for v in poly_y_m]
+    if not vx:
         raise ValueError("the polyline has no vertex")
-    if vx.size == 1:
-        return np.asarray(np.hypot(px[:, 0] - vx[0], py[:, 0] - vy[0]))
-    ax, ay = vx[:-1][None, :], vy[:-1][None, :]
-    dx, dy = (vx[1:] - vx[:-1])[None, :], (vy[1:] - vy[:-1])[None, :]
-    dd = dx * dx + dy * dy
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = np.where(dd > 0.0, ((px - ax) * dx + (py - ay) * dy) / dd, 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    dist = np.hypot(px - (ax + t * dx), py - (ay + t * dy))
-    return np.asarray(dist.min(axis=1))
+    if len(vx) == 1:  # a single point: a segment of length 0
+        vx, vy = vx * 2, vy * 2
+    # One segment at a time over the whole path, in place: a points x segments array is
+    # several times slower (its temporaries leave the cache).
+    best = np.full(x.shape, np.inf)
+    ex, ey, t = np.empty_like(x), np.empty_like(x), np.empty_like(x)
+    for k in range(len(vx) - 1):
+        x0, y0, x1, y1 = vx[k], vy[k], vx[k + 1], vy[k + 1]
+        dx, dy = x1 - x0, y1 - y0
+        ll = dx * dx + dy * dy
+        np.subtract(x, x0, out=ex)
+        np.subtract(y, y0, out=ey)
+        if ll > 0.0:  # else a point: the distance to it
+            np.multiply(ex, dx, out=t)
+            t += ey * dy
+            t /= ll
+            np.clip(t, 0.0, 1.0, out=t)
+            ex -= t * dx
+            ey -= t * dy
+        np.multiply(ex, ex, out=ex)
+        ex += ey * ey
+        np.minimum(best, ex, out=best)
+    return np.asarray(np.sqrt(best))
 
 
 def plan_polyline(plan: Plan, start_xy: tuple[float, float]) -> tuple[list[float], list[float]]:

@@ -65,10 +65,12 @@ def prepare_mission(
     origin_latlon: tuple[float, float] | None,
     start_pose: tuple[float, float, float] | None,
     plant: Plant | None = None,
+    predict: bool = True,
 ) -> Prepared:
     """Plan, shape and predict. start_pose None: `default_start` (else the first way-point).
-    plant: the prediction's plant (default: the parameters' model). Raises RouteError with the
-    reason named: the items' (as build_route) or the corridor's."""
+    plant: the prediction's plant (default: the parameters' model). predict False: no
+    prediction unless the shaping needs one (`vfo-rt evaluate` drives the plan itself).
+    Raises RouteError with the reason named: the items' (as build_route) or the corridor's."""
     config = controller_config(values)
     rate_hz = float(values["VFO_RATE_HZ"])
     start = start_pose or default_start(items, origin_latlon)
@@ -83,6 +85,8 @@ def prepare_mission(
         start = (th, w[0].x_m, w[0].y_m)
     corridor_m = float(values.get("VFO_CORRIDOR", 0.0))
     auto = int(values.get("VFO_AUTO_ETA", 0)) == 1
+    if not predict and corridor_m <= 0.0 and not auto:
+        return Prepared(route, config, rate_hz, start, None, ())
     try:
         shaped = shape(p, config, start, rate_hz, corridor_m, auto, plant)
     except CorridorError as exc:
