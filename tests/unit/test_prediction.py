@@ -233,3 +233,22 @@ def test_a_limit_change_re_plans_a_shaped_mission():
     r.set_param("VFO_WMAX", 1.0)
     assert r.svc.route is not before and "Re-planned after VFO_WMAX change" in r.texts(mark)
     assert r.svc._prepared.prediction.max_abs_u1_radps <= 1.0 + 1e-9
+
+
+def test_under_way_the_prediction_starts_toward_the_current_item():
+    """A mission replaced under way goes on toward its current item: the prediction (and so
+    the corridor and fence checks) starts there, from the rover's pose, not at way-point 1."""
+    items = square_mission()  # home (0,0); WP1 (3,0), WP2 (3,3), WP3 (0,3), WP4 (0,0)
+    pose = (math.pi / 2, 3.0, 0.5)  # past WP1, heading east toward WP2
+    whole = prepare_mission(items, values(), None, pose)
+    on = prepare_mission(items, values(), None, pose, current_seq=2)
+    assert whole.prediction is not None and on.prediction is not None
+    assert on.prediction.complete and on.prediction.all_within_eps
+    # the straight segments from the pose: to WP2 (2.5 m), WP3 (3 m), WP4 (3 m)
+    assert on.prediction.polyline_length_m == pytest.approx(8.5)
+    assert whole.prediction.polyline_length_m == pytest.approx(0.5 + 9.0)  # back to WP1 first
+    assert on.prediction.duration_s < whole.prediction.duration_s
+    assert on.prediction.max_dev_segment >= 2
+    # an item past the last way-point: driving goes on toward the last one
+    last = prepare_mission(items, values(), None, (0.0, 0.0, 2.0), current_seq=9)
+    assert last.prediction is not None and last.prediction.polyline_length_m == pytest.approx(2.0)

@@ -68,8 +68,9 @@ def with_etas(plan: Plan, etas: list[float] | tuple[float, ...] | None) -> Plan:
 
 class _Predictor:
     def __init__(self, config: ControllerConfig, start_pose: tuple[float, float, float],
-                 rate_hz: float, plant: Plant | None) -> None:
+                 rate_hz: float, plant: Plant | None, segment: int = 1) -> None:
         self.config, self.start, self.rate, self.plant = config, start_pose, rate_hz, plant
+        self.segment = segment
         self.runs = 0
 
     def __call__(self, plan: Plan) -> tuple[Prediction, SegmentStats]:
@@ -77,7 +78,8 @@ class _Predictor:
         plant = None
         if self.plant is not None:  # a given plant is copied: every run starts from rest
             plant = copy.deepcopy(self.plant)
-        return predict_segments(plan, self.config, self.start, self.rate, plant)
+        return predict_segments(plan, self.config, self.start, self.rate, plant,
+                                segment=self.segment)
 
 
 def _admissible(p: Prediction, corridor_m: float) -> bool:
@@ -152,10 +154,11 @@ def shape(
     corridor_m: float = 0.0,
     auto_eta: bool = False,
     plant: Plant | None = None,
+    segment: int = 1,
 ) -> Shaped:
     """The plan to drive and its prediction: eta chosen (auto_eta) and shaped to keep the
     corridor (corridor_m > 0). Both off: the plan as it is, predicted. Raises CorridorError."""
-    run = _Predictor(config, start_pose, rate_hz, plant)
+    run = _Predictor(config, start_pose, rate_hz, plant, segment)
     if auto_eta:
         plan, pred, stats = choose_etas(plan, run, corridor_m)
     else:

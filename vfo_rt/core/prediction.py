@@ -134,9 +134,12 @@ def point_distances(
     return np.asarray(np.sqrt(best))
 
 
-def plan_polyline(plan: Plan, start_xy: tuple[float, float]) -> tuple[list[float], list[float]]:
-    xs = [start_xy[0]] + [w.x_m for w in plan.waypoints]
-    ys = [start_xy[1]] + [w.y_m for w in plan.waypoints]
+def plan_polyline(plan: Plan, start_xy: tuple[float, float], segment: int = 1
+                  ) -> tuple[list[float], list[float]]:
+    """start -> way-point `segment` -> ... -> way-point N: the straight segments driven."""
+    wps = plan.waypoints[segment - 1:]
+    xs = [start_xy[0]] + [w.x_m for w in wps]
+    ys = [start_xy[1]] + [w.y_m for w in wps]
     return xs, ys
 
 
@@ -156,12 +159,13 @@ def predict(
     rate_hz: float = 50.0,
     plant: Plant | None = None,
     t_max_s: float | None = None,
+    segment: int = 1,
 ) -> Prediction:
     """Drive `plan` offline from start_pose (theta, x, y) and measure the run. plant None: the
     one config.lag_tau_s describes (model_plant). t_max_s None: 3x the plan's bound (44) plus a
     minute, at most MAX_PREDICT_STEPS periods: the prediction ends in bounded time (a run that
     has not completed by then is `complete=False`)."""
-    return predict_segments(plan, config, start_pose, rate_hz, plant, t_max_s)[0]
+    return predict_segments(plan, config, start_pose, rate_hz, plant, t_max_s, segment)[0]
 
 
 def predict_segments(
@@ -171,8 +175,10 @@ def predict_segments(
     rate_hz: float = 50.0,
     plant: Plant | None = None,
     t_max_s: float | None = None,
+    segment: int = 1,
 ) -> tuple[Prediction, SegmentStats]:
-    """predict() and the per-segment figures of the same run."""
+    """predict() and the per-segment figures of the same run. segment: the run starts toward
+    that way-point (a mission changed under way); the polyline then starts there too."""
     if plant is None:
         plant = model_plant(config.lag_tau_s, start_pose)
     if t_max_s is None:
@@ -180,12 +186,12 @@ def predict_segments(
         t_max_s = min(60.0 + 3.0 * (bound if bound is not None else 600.0),
                       MAX_PREDICT_STEPS / rate_hz)
     res = simulate(plan, config, start_pose=start_pose, rate_hz=rate_hz, t_max_s=t_max_s,
-                   record=True, plant=plant)
+                   record=True, plant=plant, segment=segment)
     tr = res.trace
     x = np.asarray(tr["x"], dtype=float)
     y = np.asarray(tr["y"], dtype=float)
     seg = np.asarray(tr["segment"], dtype=np.int64)
-    poly_x, poly_y = plan_polyline(plan, (start_pose[1], start_pose[2]))
+    poly_x, poly_y = plan_polyline(plan, (start_pose[1], start_pose[2]), segment)
     dist = point_distances(x, y, poly_x, poly_y)
     k = int(np.argmax(dist)) if dist.size else -1
     dev = float(dist[k]) if k >= 0 else 0.0
@@ -202,7 +208,7 @@ def predict_segments(
     poly_len = float(np.hypot(np.diff(poly_x), np.diff(poly_y)).sum())
     pred = Prediction(
         complete=res.complete,
-        all_within_eps=len({p[0] for p in res.passed}) == plan.n,
+        all_within_eps=len({p[0] for p in res.passed}) == plan.n - segment + 1,
         duration_s=res.end_time_s,
         path_length_m=float(steps.sum()),
         polyline_length_m=poly_len,

@@ -51,15 +51,19 @@ def simulate(
     plant: Plant | None = None,
     sensor: OdometrySensor | None = None,
     record_path: bool = False,
+    segment: int = 1,
 ) -> SimResult:
     """Run the mission from start_pose (theta, x, y) until it completes (plus settle_s) or
     t_max_s. The plant (default: the ideal unicycle at start_pose; a given plant starts where
     it is) sees each command held for one period; the controller sees the true pose, or the
     sensor's samples (noise, delay, drops) when one is given. record_path keeps only the
-    path (x, y per step), for the metrics of many runs."""
+    path (x, y per step), for the metrics of many runs. segment: start toward that way-point
+    (1..N), as a mission changed under way continues toward its current item."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     ctl = VfoController(plan, config)
+    if segment != 1:
+        ctl.reset(segment)
     st = ctl.status
     dt = 1.0 / rate_hz
     if plant is None:

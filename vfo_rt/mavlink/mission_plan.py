@@ -53,6 +53,15 @@ def default_start(items: Sequence[MissionItem], origin_latlon: tuple[float, floa
     return 0.0, 0.0, 0.0  # a global home with no origin is the origin itself
 
 
+def start_segment(route: Route, current_seq: int | None) -> int:
+    """The way-point (1..N) driving goes on toward when the mission replaces one under way at
+    item `current_seq` (as the service does: the first way-point at or after it, else the
+    last); 1 when not under way."""
+    if current_seq is None or route.plan is None:
+        return 1
+    return route.segment_of_seq(max(current_seq, 1)) or route.plan.n
+
+
 def wp_name(route: Route, segment: int) -> str:
     """`WP3`: the mission item (seq) that ends plan segment `segment`."""
     assert route.plan is not None
@@ -66,10 +75,13 @@ def prepare_mission(
     start_pose: tuple[float, float, float] | None,
     plant: Plant | None = None,
     predict: bool = True,
+    current_seq: int | None = None,
 ) -> Prepared:
     """Plan, shape and predict. start_pose None: `default_start` (else the first way-point).
     plant: the prediction's plant (default: the parameters' model). predict False: no
     prediction unless the shaping needs one (`vfo-rt evaluate` drives the plan itself).
+    current_seq: under way, the item driving goes on toward (the service keeps its current
+    item across an upload): the prediction starts from start_pose toward it, not way-point 1.
     Raises RouteError with the reason named: the items' (as build_route) or the corridor's."""
     config = controller_config(values)
     rate_hz = float(values["VFO_RATE_HZ"])
@@ -88,7 +100,8 @@ def prepare_mission(
     if not predict and corridor_m <= 0.0 and not auto:
         return Prepared(route, config, rate_hz, start, None, ())
     try:
-        shaped = shape(p, config, start, rate_hz, corridor_m, auto, plant)
+        shaped = shape(p, config, start, rate_hz, corridor_m, auto, plant,
+                       start_segment(route, current_seq))
     except CorridorError as exc:
         pr = exc.prediction
         if exc.unchecked:

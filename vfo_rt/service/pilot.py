@@ -30,7 +30,12 @@ from vfo_rt.io.links import Link
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
-from vfo_rt.mavlink.mission_plan import Prepared, prediction_texts, prepare_mission
+from vfo_rt.mavlink.mission_plan import (
+    Prepared,
+    prediction_texts,
+    prepare_mission,
+    start_segment,
+)
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
@@ -370,12 +375,17 @@ class Pilot(Fencing):
         # Before the firmware tells its origin, the one the mission was planned with stands in.
         origin = self.fw.origin_latlon or self.saved_origin
         try:
-            prep = prepare_mission(items, self.params.snapshot(), origin, start)
+            prep = prepare_mission(items, self.params.snapshot(), origin, start,
+                                   current_seq=self._under_way_seq())
         except RouteError as exc:
             raise MissionRejected(exc.result, exc.message, exc.seq) from exc
         self._fence_check(prep)  # its predicted path must stay inside the fence
         self._prepared = prep
         return prep.route
+
+    def _under_way_seq(self) -> int | None:
+        """The item driving goes on toward across a new plan (None: not under way)."""
+        return self.missions.current_seq if self.drive.under_way else None
 
     def _active_prepared(self, fresh: bool = False) -> Prepared | None:
         """The active mission's plan and prediction; fresh (or none kept for it): planned
@@ -389,7 +399,8 @@ class Pilot(Fencing):
             start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
             try:
                 prep = prepare_mission(self.route.items, self.params.snapshot(),
-                                       self.fw.origin_latlon or self.saved_origin, start)
+                                       self.fw.origin_latlon or self.saved_origin, start,
+                                       current_seq=self._under_way_seq())
             except RouteError:
                 return None
         return prep
@@ -401,7 +412,7 @@ class Pilot(Fencing):
         seg = 1
         keep = self.drive.under_way
         if route.plan is not None and keep:
-            seg = route.segment_of_seq(max(self.missions.current_seq, 1)) or route.plan.n
+            seg = start_segment(route, self.missions.current_seq)
         self._install_route(route, seg, keep=keep)
         self._mission_dirty = True
         for text in self._prediction_texts(route):
