@@ -38,7 +38,8 @@ def odom(t_ms: int) -> bytes:
 def make_service() -> tuple[Service, ByteLink, ByteLink, SimClock]:
     clock = SimClock(100.0)
     veh, gcs = ByteLink(1, 191), ByteLink(1, 1)
-    svc = Service(ServiceConfig(clock="wall"), veh, [gcs], clock=clock, wall=clock)
+    svc = Service(ServiceConfig(clock="wall", planning="inline"), veh, [gcs], clock=clock,
+                  wall=clock)
     veh.inbox.append(odom(1000))
     svc.tick(clock.now(), clock.now())
     # a real upload of SimA through the protocol

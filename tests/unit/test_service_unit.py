@@ -84,12 +84,14 @@ def sim_a() -> list[MissionItem]:
 
 class Rig:
     def __init__(self, state_dir: Path | None = None, rate_hz: float = 50.0,
-                 start: tuple[float, float, float] = START, profile: int | None = 0) -> None:
+                 start: tuple[float, float, float] = START, profile: int | None = 0,
+                 planning: str = "inline") -> None:
         self.period_ms = round(1000.0 / rate_hz)
         self.clock = SimClock(100.0)
         self.veh = FakeLink(1, 191)
         self.gcs = FakeLink(1, 1)
-        self.svc = Service(ServiceConfig(rate_hz=rate_hz, state_dir=state_dir), self.veh,
+        self.svc = Service(ServiceConfig(rate_hz=rate_hz, state_dir=state_dir, planning=planning),
+                           self.veh,
                            [self.gcs], clock=self.clock, wall=self.clock)
         self.sim = new_vehicle(start)
         self.block_pose = False  # drop the firmware's pose messages (odometry loss)

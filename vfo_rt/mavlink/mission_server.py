@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -75,6 +75,16 @@ class _Plan:
         return rejection_text(detail) if self.name == "Mission" else f"{self.name} rejected: {detail}"
 
 
+@runtime_checkable
+class Pending(Protocol):
+    """A validator's answer still being worked out (e.g. a concurrent.futures.Future):
+    poll() asks done() and then takes result(), the plan, or raises MissionRejected."""
+
+    def done(self) -> bool: ...
+
+    def result(self) -> object: ...
+
+
 @dataclass
 class _Upload:
     peer: Peer
@@ -85,6 +95,7 @@ class _Upload:
     items: list[MissionItem] = field(default_factory=list)
     legacy: bool | None = None  # first item was a float MISSION_ITEM -> ask with MISSION_REQUEST
     retries: int = 0
+    pending: Pending | None = None  # all items in, the validator still deciding
 
 
 @dataclass(frozen=True)
@@ -197,6 +208,11 @@ class MissionServer:
         up = self._upload
         if up is None:
             return []
+        if up.pending is not None:  # every item is in: no retries, the answer comes when known
+            if not up.pending.done():
+                return []
+            self._upload = None
+            return self._decide(up, up.pending.result)
         # Give up on no progress for the whole retry budget, also when a client keeps sending
         # wrong items (each re-request resets the resend timer, not the progress clock).
         stalled = now_s - up.last_progress_s >= self.item_timeout_s * (self.max_retries + 1)
@@ -286,6 +302,8 @@ class MissionServer:
                 return [self._ack(peer, done.result, mtype)]
             return self._refuse(peer, mav.MAV_MISSION_ERROR,
                                 f"{self._plans[mtype].name} item {seq}: no upload", mtype)
+        if up.pending is not None:
+            return []  # the client repeats its last item while we decide: the ACK will come
         expected = len(up.items)
         if seq == expected - 1:
             return []  # duplicate of the item we have (we repeated a request); next is asked
@@ -302,11 +320,21 @@ class MissionServer:
 
     def _finish(self, up: _Upload) -> list[Outgoing]:
         self._upload = None
+        store = self._plans[up.mtype]
+        return self._decide(up, lambda: store.validate(list(up.items)))
+
+    def _decide(self, up: _Upload, outcome: Callable[[], object]) -> list[Outgoing]:
+        """Answer a complete upload with the validator's outcome (the plan, MissionRejected or
+        a Pending still being worked out, which keeps the upload open until poll() sees it)."""
         items = up.items
         store = self._plans[up.mtype]
         mtype = up.mtype
         try:
-            plan = store.validate(list(items))
+            plan = outcome()
+            if isinstance(plan, Pending):
+                up.pending = plan
+                self._upload = up  # still this client's: its repeats wait, others are busy
+                return []
         except MissionRejected as rej:
             result = rej.result if rej.result != mav.MAV_MISSION_ACCEPTED else mav.MAV_MISSION_ERROR
             self._finished = _Finished(up.peer, up.count, result, mtype)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from concurrent.futures import Executor
 from typing import IO, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -32,18 +33,17 @@ from vfo_rt.mavlink.commands import CommandServer, Result
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_plan import (
     Prepared,
-    prediction_texts,
-    prepare_mission,
     start_segment,
 )
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
 from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
-from vfo_rt.mission.route import Route, RouteError
+from vfo_rt.mission.route import Route
 from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
 from vfo_rt.service.fencing import Fencing
 from vfo_rt.service.oplog import log_protocol
+from vfo_rt.service.planning import MissionPlanning
 from vfo_rt.service.streams import Streams
 
 log = logging.getLogger("vfo_rt.service.pilot")
@@ -56,7 +56,7 @@ _MODE_EVENTS = {modes.HOLD: Event.SET_HOLD, modes.GUIDED: Event.SET_GUIDED}
 _LOUD = frozenset({Event.STOP, Event.CLEAR})  # "HOLD: why" told to the operator
 
 
-class Pilot(Fencing):
+class Pilot(Fencing, MissionPlanning):
     # wired by the service
     fw: FirmwareSide
     vehicle: Link
@@ -85,6 +85,7 @@ class Pilot(Fencing):
         self._stepped_seq = -1
         self._reported_passes = 0
         self._prepared: Prepared | None = None  # the last mission planned, with its prediction
+        self._planner: Executor | None = None  # plans uploads made under way
         self._init_fencing()
 
     # ---- the driving state, read --------------------------------------------------------
@@ -367,44 +368,6 @@ class Pilot(Fencing):
     def _controller_config(self) -> ControllerConfig:
         return controller_config(self.params.snapshot())
 
-    def _validate_mission(self, items: list[MissionItem]) -> Route:
-        """Plan, shape and predict (mission_plan.prepare_mission) from the current pose, or
-        home when the firmware has not told it; the upload report comes from the prediction."""
-        odom = self.fw.odom
-        start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
-        # Before the firmware tells its origin, the one the mission was planned with stands in.
-        origin = self.fw.origin_latlon or self.saved_origin
-        try:
-            prep = prepare_mission(items, self.params.snapshot(), origin, start,
-                                   current_seq=self._under_way_seq())
-        except RouteError as exc:
-            raise MissionRejected(exc.result, exc.message, exc.seq) from exc
-        self._fence_check(prep)  # its predicted path must stay inside the fence
-        self._prepared = prep
-        return prep.route
-
-    def _under_way_seq(self) -> int | None:
-        """The item driving goes on toward across a new plan (None: not under way)."""
-        return self.missions.current_seq if self.drive.under_way else None
-
-    def _active_prepared(self, fresh: bool = False) -> Prepared | None:
-        """The active mission's plan and prediction; fresh (or none kept for it): planned
-        again with the current parameters, without installing anything. None: no mission, or
-        it no longer plans."""
-        if self.route is None or self.route.plan is None:
-            return None
-        prep = self._prepared
-        if fresh or prep is None or prep.route is not self.route:
-            odom = self.fw.odom
-            start = (odom.theta_rad, odom.x_m, odom.y_m) if odom else None
-            try:
-                prep = prepare_mission(self.route.items, self.params.snapshot(),
-                                       self.fw.origin_latlon or self.saved_origin, start,
-                                       current_seq=self._under_way_seq())
-            except RouteError:
-                return None
-        return prep
-
     def _replace_mission(self, items: list[MissionItem], route: Route) -> int | None:
         """A complete, accepted upload: swap atomically. Under way, driving continues toward
         the current item of the new mission (the first way-point at or after the current seq,
@@ -460,12 +423,6 @@ class Pilot(Fencing):
         for text in self._prediction_texts(route)[1:]:
             self._outbox += statustext(SEV_INFO, text)
 
-    def _prediction_texts(self, route: Route) -> list[str]:
-        prep = self._prepared
-        if prep is not None and prep.route is route:
-            return prediction_texts(prep)
-        return [f"Mission: {route.n_waypoints} WP"]
-
     def _on_set_current_msg(self, seq: int) -> bool:
         return self.set_mission_current(seq)[0] == ACCEPTED
 
@@ -489,3 +446,4 @@ class Pilot(Fencing):
 def _result_name(result: int) -> str:
     entry = mav.enums["MAV_RESULT"].get(result)
     return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"result {result}"
+

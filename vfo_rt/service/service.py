@@ -64,6 +64,9 @@ class ServiceConfig:
     gcs_allow: frozenset[int] | None = None  # ground-station system ids allowed to write
     control_log: Path | None = None  # per-tick controller internals, JSON lines
     phase_lock: bool = True  # wall clock: place ticks just after odometry arrivals
+    # Under way an upload is planned beside the loop: "thread" (a worker thread), or "inline"
+    # (at once, but answered from the next poll as the thread's would be: sans-IO tests).
+    planning: str = "thread"
 
 
 @dataclass
@@ -103,7 +106,7 @@ class Service(Pilot):
         self.sysid = config.sysid
         self.fw = FirmwareSide(self.sysid, config.fw_sysid, config.fw_compid)
         self.missions = MissionServer(
-            self.sysid, config.compid, self._validate_mission, self._replace_mission,
+            self.sysid, config.compid, self._validate_upload, self._replace_mission,
             on_clear=self._clear_mission, on_set_current=self._on_set_current_msg)
         self.param_server = ParamServer(self.params, self.sysid, config.compid)
         self.param_merge = ParamMerge(self.param_server, config.fw_sysid, config.fw_compid)
@@ -119,6 +122,9 @@ class Service(Pilot):
                              self.forwarder)
         vehicle_clock = config.clock == "vehicle"  # lockstep: every answer, firmware time
         Pilot.__init__(self, answer_always=vehicle_clock, vehicle_clock=vehicle_clock)
+        if config.planning not in ("thread", "inline"):
+            raise ValueError(f"planning must be 'thread' or 'inline', got {config.planning!r}")
+        self._planning_mode = config.planning
         self._veh_connected = False
         self._veh_ever_connected = False
         self._fw_state: tuple[bool, int | None] | None = None  # (armed, mode) last logged
@@ -166,7 +172,11 @@ class Service(Pilot):
                                   self.fw.origin_latlon or self.saved_origin)
 
     def _handle_mission(self, m: Any, wall_s: float) -> list[Outgoing]:
-        out = self.missions.handle(m, wall_s)
+        return self._missions_changed(self.missions.handle(m, wall_s))
+
+    def _missions_changed(self, out: list[Outgoing]) -> list[Outgoing]:
+        """After the mission server handled a message or a poll (an upload planned beside the
+        loop is answered from poll): save what changed, tell the current item."""
         if self._mission_dirty:
             self._mission_dirty = False
             self._save_mission()
@@ -194,7 +204,7 @@ class Service(Pilot):
         self.streams.job_telemetry(loop_s, wall_s)
 
     def job_protocols(self, loop_s: float, wall_s: float) -> None:
-        self._outbox += self.missions.poll(wall_s)
+        self._outbox += self._missions_changed(self.missions.poll(wall_s))
         self._outbox += self.param_server.poll(wall_s)
         routed = self.param_merge.poll(wall_s)
         self._outbox += routed.to_stations
@@ -387,6 +397,8 @@ class Service(Pilot):
         return fds
 
     def close(self) -> None:
+        if self._planner is not None:  # an upload still being planned is dropped, unanswered
+            self._planner.shutdown(wait=False, cancel_futures=True)
         for link in (self.vehicle, *self.gcs):
             link.close()
         if self._control_log is not None:

@@ -1,0 +1,62 @@
+"""An upload made under way is planned in a worker thread (ServiceConfig.planning "thread",
+what `vfo-rt run` does): the control ticks go on meanwhile and the ACK comes when the plan is
+done. The service on fake links and a simulated clock, but a real thread and wall time (so
+e2e): between ticks the loop sleeps 1 ms, as a loop waiting for its next deadline does."""
+
+from __future__ import annotations
+
+import time
+
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from tests.unit.test_service_unit import ACC, START, Rig, sim_a
+from vfo_rt.mavlink.modes import AUTO
+from vfo_rt.mission.items import to_mission_item_int
+from vfo_rt.testing.mission_set import local_mission
+
+
+def long_mission():
+    """20 way-points from SimA's start: a long prediction (and with the corridor, several)."""
+    x0, y0 = START[1], START[2]
+    pts = [(x0, y0)] + [(x0 + 1.5 * (i % 5) - 3.0, y0 + 1.2 * i) for i in range(20)]
+    return local_mission(pts, 0.0)
+
+
+def test_an_upload_under_way_is_planned_while_the_rover_is_driven():
+    r = Rig(planning="thread")
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED  # stopped: planned at once
+    r.set_param("VFO_CORRIDOR", 0.25)  # shaping: several predictions for the long mission
+    assert r.arm() == ACC and r.set_mode(AUTO) == ACC
+    r.tick(100)
+    old = r.svc.ctl.plan
+    items = long_mission()
+    r.send(mav.MAVLink_mission_count_message(1, 1, len(items), 0))
+    mark = len(r.got)
+    sent_last = False
+    for _ in range(200):  # the item exchange, one tick each
+        r.tick()
+        new, mark = r.got[mark:], len(r.got)
+        for m in new:
+            if m.get_type() == "MISSION_REQUEST_INT":
+                r.send(to_mission_item_int(items[m.seq], 1, 1))
+                sent_last = m.seq == len(items) - 1
+        if sent_last:
+            break
+    assert sent_last
+    fw_mark, ack, ticks = len(r.fw_got), None, 0
+    deadline = time.monotonic() + 30.0
+    while ack is None and time.monotonic() < deadline:
+        time.sleep(0.001)
+        r.tick()
+        ticks += 1
+        acks = [m for m in r.got[mark:] if m.get_type() == "MISSION_ACK"]
+        ack = acks[0] if acks else None
+        mark = len(r.got)
+        if ticks == 1:  # the plan is being worked out: the old one still drives
+            assert ack is None and r.svc.ctl.plan is old and r.svc.driving
+            assert r.svc.missions.upload_peer is not None
+    assert ack is not None and ack.type == mav.MAV_MISSION_ACCEPTED
+    assert ticks > 1 and r.setpoints(fw_mark), "no tick while the upload was planned"
+    assert r.svc.ctl.plan is not old and r.svc.route.plan.n == 20
+    assert r.svc.route.plan.etas is not None  # shaped for the corridor, in the thread
+    r.svc.close()
