@@ -55,6 +55,27 @@ def _setpoint(rng: random.Random) -> mav.MAVLink_set_position_target_local_ned_m
         rng.randrange(2**16), *[f() for _ in range(11)])
 
 
+def _local_position(rng: random.Random) -> mav.MAVLink_local_position_ned_message:
+    return mav.MAVLink_local_position_ned_message(rng.randrange(2**32),
+                                                  *[_rand_float(rng) for _ in range(6)])
+
+
+def _attitude(rng: random.Random) -> mav.MAVLink_attitude_message:
+    return mav.MAVLink_attitude_message(rng.randrange(2**32),
+                                        *[_rand_float(rng) for _ in range(6)])
+
+
+def _global_position(rng: random.Random) -> mav.MAVLink_global_position_int_message:
+    i32 = lambda: rng.choice((0, rng.randrange(-2**31, 2**31)))  # noqa: E731
+    i16 = lambda: rng.choice((0, rng.randrange(-2**15, 2**15)))  # noqa: E731
+    return mav.MAVLink_global_position_int_message(
+        rng.randrange(2**32), i32(), i32(), i32(), i32(), i16(), i16(), i16(),
+        rng.choice((0, 65535, rng.randrange(2**16))))
+
+
+POSE = (_local_position, _attitude, _global_position)
+
+
 def _frames(rng: random.Random, n: int, sign_key: bytes | None = None) -> bytes:
     """n frames, mostly hot ones, some others, from random senders."""
     tx = mav.MAVLink(None, rng.randrange(1, 256), rng.randrange(256))
@@ -64,10 +85,12 @@ def _frames(rng: random.Random, n: int, sign_key: bytes | None = None) -> bytes:
     for _ in range(n):
         tx.srcSystem, tx.srcComponent = rng.randrange(1, 256), rng.randrange(256)
         kind = rng.random()
-        if kind < 0.45:
+        if kind < 0.35:
             m = _odometry(rng)
-        elif kind < 0.9:
+        elif kind < 0.6:
             m = _setpoint(rng)
+        elif kind < 0.9:
+            m = rng.choice(POSE)(rng)
         else:
             m = mav.MAVLink_heartbeat_message(10, 3, 0, 4, 0, 3)
         out += m.pack(tx)
@@ -107,7 +130,10 @@ def test_random_frames_whole_chunks(seed: int) -> None:
     rng = random.Random(seed)
     got = _compare([_frames(rng, rng.randrange(1, 6)) for _ in range(60)])
     assert {g[0] for g in got} >= {"MAVLink_odometry_message",
-                                   "MAVLink_set_position_target_local_ned_message"}
+                                   "MAVLink_set_position_target_local_ned_message",
+                                   "MAVLink_local_position_ned_message",
+                                   "MAVLink_attitude_message",
+                                   "MAVLink_global_position_int_message"}
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -180,8 +206,10 @@ def test_a_callback_on_the_parser_still_hears_each_message() -> None:
 def test_hot_frames_do_not_reach_pymavlinks_parser() -> None:
     rng = random.Random(14)
     tx = mav.MAVLink(None, 1, 1)
-    data = bytes(_odometry(rng).pack(tx) + _setpoint(rng).pack(tx))
+    data = bytearray(_odometry(rng).pack(tx) + _setpoint(rng).pack(tx))
+    for make in POSE:
+        data += make(rng).pack(tx)
     p = _parser()
     p.parse_buffer = lambda d: pytest.fail("fell back to pymavlink")  # type: ignore[method-assign]
-    out = fast_decode.parse_buffer(p, data) or []
-    assert [m.get_msgId() for m in out] == [331, 84]
+    out = fast_decode.parse_buffer(p, bytes(data)) or []
+    assert [m.get_msgId() for m in out] == [331, 84, 32, 30, 33]

@@ -8,7 +8,7 @@ import random
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from tests.unit.test_fast_decode import KEY, _odometry, _setpoint
+from tests.unit.test_fast_decode import KEY, POSE, _odometry, _setpoint
 from vfo_rt.io import fast_encode
 from vfo_rt.mavlink import signing
 
@@ -47,7 +47,7 @@ def test_same_frames_as_pymavlink(seed: int) -> None:
     rng = random.Random(seed)
     ref, fast = _pair(rng)
     for _ in range(300):
-        make = rng.choice((_odometry, _setpoint))
+        make = rng.choice((_odometry, _setpoint, *POSE))
         s = rng.getstate()
         a = make(rng)
         rng.setstate(s)

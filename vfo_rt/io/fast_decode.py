@@ -1,4 +1,5 @@
-"""A leaner decode of the hot messages (ODOMETRY, SET_POSITION_TARGET_LOCAL_NED), same results.
+"""A leaner decode of the hot messages, same results: ODOMETRY and SET_POSITION_TARGET_LOCAL_NED
+(every step) and the pose streams beside them (LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT).
 
 pymavlink's MAVLink.parse_buffer spends most of a hot frame's ~13 us in Python bookkeeping: a
 parse_char per frame, slicing the buffer twice, and a per-field loop with sum()/isinstance()
@@ -23,7 +24,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-HOT_IDS = (mav.MAVLINK_MSG_ID_ODOMETRY, mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
+HOT_IDS = (mav.MAVLINK_MSG_ID_ODOMETRY, mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+           mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE,
+           mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
 _V2 = mav.PROTOCOL_MARKER_V2
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id lo/hi
 _CRC = struct.Struct("<H")

@@ -1,4 +1,5 @@
-"""A leaner encode of the hot messages (ODOMETRY, SET_POSITION_TARGET_LOCAL_NED), same bytes.
+"""A leaner encode of the hot messages (fast_decode.HOT_IDS: ODOMETRY, the setpoint, the pose
+streams), same bytes.
 
 pymavlink's MAVLink.send(msg) packs through MAVLink_message._pack: a header object, a
 byte-by-byte loop stripping trailing zeros, two CRC objects, several bytearray copies.
