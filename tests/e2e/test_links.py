@@ -450,3 +450,20 @@ def test_peer_joined_and_send_to_one_peer(opened, scheme: str) -> None:
     server.close()
     server.close()
     assert [k for k, _ in rec.events].count("closed") == 1  # told once
+
+
+def test_tcp_client_told_not_readable_skips_the_read_but_not_an_unsent_tail(opened) -> None:
+    server = opened("tcpin:127.0.0.1:0")
+    c = opened(f"tcp:127.0.0.1:{server.local_address[1]}", GCS)
+    pump([server, c], lambda: server.connected and c.connected)
+    assert server.send(heartbeat(server.mav, 7))
+    time.sleep(0.05)  # the frame is in the client's socket
+    t = time.monotonic()
+    assert c.poll(t, readable=False) == []  # told "nothing readable": no read
+    assert modes(c.poll(t)) == [7]  # still there, read as usual
+    # an unsent tail is due whatever select() said: poll pushes it out (and reads)
+    c._st.pending += frame(8)  # as _Stream.put leaves a partly written frame
+    assert server.send(heartbeat(server.mav, 9))
+    time.sleep(0.05)
+    assert modes(c.poll(t, readable=False)) == [9] and not c._st.pending
+    assert modes(collect(server, 1)) == [8]

@@ -44,6 +44,10 @@ class _RetryingStreamLink(Link):
     def fileno(self) -> int | None:
         return self._st.obj.fileno() if self._st is not None else None
 
+    def _idle(self, now_s: float) -> bool:
+        # connected with no unsent tail: _poll() would only read (connecting has no fd)
+        return self._st is not None and not self._st.pending
+
     @property
     def peers(self) -> list[Any]:
         return [self._st.peer] if self._st is not None else []

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import select
 import time
 from collections import deque
 from collections.abc import Collection
@@ -331,7 +332,8 @@ class Service(Pilot):
         new_odom = False
         fw = self.fw
         debug = self._debug
-        for m in self.vehicle.poll(wall_s):
+        vfd = self.vehicle.fileno() if ready is not None else None
+        for m in self.vehicle.poll(wall_s, readable=vfd is None or ready is None or vfd in ready):
             if fw.handle(m, wall_s):
                 new_odom = True
             if debug:
@@ -360,7 +362,7 @@ class Service(Pilot):
         if loop_jobs:
             self.counters.ticks += 1
         if read:
-            self.read_links(wall_s)
+            self.read_links(wall_s, self._readable_now())
         self.sched.run(loop_s, wall_s, loop_jobs)
         self.flush()
         self.forwarder.flush(self.router)
@@ -372,6 +374,17 @@ class Service(Pilot):
     def run(self, stop: Any = None, max_ticks: int | None = None) -> None:
         """Run until stop.is_set() (or max_ticks). Never raises for link trouble."""
         self.loop.run(self.cfg.clock == "vehicle", stop, max_ticks)
+
+    def _readable_now(self) -> list[int] | None:
+        """The links' fds readable right now (one select(0) instead of an empty read per link);
+        None (read every link) when there is no fd or select() cannot take them."""
+        fds = self.fds()
+        if not fds:
+            return None
+        try:
+            return select.select(fds, (), (), 0.0)[0]
+        except (OSError, ValueError):
+            return None
 
     def fds(self) -> list[int]:
         """File descriptors of every link, for select()."""
