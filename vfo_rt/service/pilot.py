@@ -35,7 +35,7 @@ from vfo_rt.mavlink.params import ParamStore, controller_config
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route, RouteError, RouteSettings, build_route
-from vfo_rt.service.driving import Driving, Engagement, Event, Phase, Refused
+from vfo_rt.service.driving import AUTO_PHASES, Driving, Engagement, Event, Odometry, Phase, Refused
 from vfo_rt.service.fencing import Fencing
 from vfo_rt.service.oplog import log_protocol
 from vfo_rt.service.streams import Streams
@@ -295,20 +295,25 @@ class Pilot(Fencing):
 
     # ---- the control job -----------------------------------------------------------------
     def job_control(self, loop_s: float, wall_s: float) -> None:
-        """The hot path (every tick, up to 500 Hz): one controller step per new sample."""
-        odom = self.fw.odom
+        """The hot path (every tick, up to 500 Hz): one controller step per new sample.
+        Driving's states are read as attributes here, not through its properties (armed,
+        driving, odom_lost, mission_done): a call each is most of the job's own cost."""
+        fw = self.fw
+        odom = fw.odom
         if odom is None:
             return
         age = wall_s - odom.wall_s
         ctl = self.ctl
         d = self.drive
+        armed = d.engagement is Engagement.ARMED
+        phase = d.phase
         # After "Mission complete" (VFO_SETTLE_T > 0) the final stage goes on holding the pose
         # closed-loop while armed, instead of an open-loop zero the lagging wheels coast through.
-        holds = ctl is not None and ctl.config.settle_s > 0.0
-        holding = holds and d.armed and d.phase is Phase.DONE
-        fresh = self._odom_stale_s(odom, wall_s) <= self._odom_tmo
-        if ctl is not None and (d.driving or holding) and not d.odom_lost and fresh:
-            seq = self.fw.odom_seq
+        if (ctl is not None and armed and d.odometry is not Odometry.LOST
+                and (phase in AUTO_PHASES or (phase is Phase.DONE and ctl.config.settle_s > 0.0))
+                and (age if not self._vehicle_clock else self._odom_stale_s(odom, wall_s))
+                <= self._odom_tmo):
+            seq = fw.odom_seq
             if seq != self._stepped_seq:
                 self._stepped_seq = seq
                 if self._announce is not None:
@@ -318,6 +323,7 @@ class Pilot(Fencing):
                 u1, u2 = ctl.step(odom.t_s, odom.theta_rad, odom.x_m, odom.y_m)
                 st = ctl.status
                 if len(st.passed) != self._reported_passes or st.complete:
+                    holds = ctl.config.settle_s > 0.0  # as it was before the events below
                     self._report_progress()
                     if d.mission_done and not holds:
                         u1 = u2 = 0.0
@@ -329,8 +335,9 @@ class Pilot(Fencing):
         else:
             u1 = u2 = 0.0
             self.last_u = (0.0, 0.0)
-        if d.armed or d.engagement is Engagement.ARMING or self._answer_always:
-            self.vehicle.send(self.fw.setpoint(u1, u2, odom.time_boot_ms))
+        eng = d.engagement  # again: the events above may have moved it
+        if eng is Engagement.ARMED or eng is Engagement.ARMING or self._answer_always:
+            self.vehicle.send(fw.setpoint(u1, u2, odom.time_boot_ms))
             self.counters.setpoints += 1
         self.odom_age.append(age)
 
