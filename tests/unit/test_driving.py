@@ -190,3 +190,13 @@ def test_every_event_in_every_state_combination_matches_the_table_walk() -> None
                      if (st := TABLE.get((s, event))) is not None and st.to is not None]
             if got[0] == "refused" or not moved:
                 assert d.states == combo and (got[0] == "refused" or not changes)
+
+
+def test_members_hash_by_identity_and_still_look_up_by_value() -> None:
+    from vfo_rt.service.driving import REGIONS, Event
+
+    for cls in (*REGIONS, Event):
+        for m in cls:
+            assert hash(m) == object.__hash__(m)
+            assert cls(m.value) is m and {m: 1}[cls(m.value)] == 1
+            assert {cls(m.value)} == {m}

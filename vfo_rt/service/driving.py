@@ -35,7 +35,15 @@ from enum import Enum
 from vfo_rt.mavlink import modes
 
 
-class Phase(Enum):
+class _Member(Enum):
+    """Hashed by identity (a member is its own singleton and compares by identity anyway):
+    Enum's own __hash__ is a Python call, paid per region in every table lookup, i.e. per
+    control tick in handle(STEPPED)."""
+
+    __hash__ = object.__hash__
+
+
+class Phase(_Member):
     NO_MISSION = "no mission"
     READY = "ready"  # a mission, not started (controller reset)
     PAUSED = "paused"  # under way, not in AUTO
@@ -47,24 +55,24 @@ class Phase(Enum):
     AUTO_STALE = "AUTO, under way, firmware restarted since"
 
 
-class Engagement(Enum):
+class Engagement(_Member):
     DISARMED = "disarmed"
     ARMING = "arming"  # asked the autopilot for armed + GUIDED; no answer yet
     ARMED = "armed"
     OVERRIDDEN = "armed, autopilot out of GUIDED"
 
 
-class Odometry(Enum):
+class Odometry(_Member):
     OK = "odometry ok"
     LOST = "odometry lost"
 
 
-class Stop(Enum):
+class Stop(_Member):
     HOLD = "HOLD"
     GUIDED = "GUIDED"
 
 
-class Geofence(Enum):
+class Geofence(_Member):
     INSIDE = "inside the fence"  # or no fence, or FENCE_ENABLE 0
     BREACHED = "fence breached"
 
@@ -73,7 +81,7 @@ State = Phase | Engagement | Odometry | Stop | Geofence
 REGIONS: tuple[type[Enum], ...] = (Phase, Engagement, Odometry, Stop, Geofence)
 
 
-class Event(Enum):
+class Event(_Member):
     ARM = "arm"
     DISARM = "disarm"  # by the operator
     DROP_ARM = "drop arm"  # the firmware disarmed, refused to engage, or restarted (if armed)
