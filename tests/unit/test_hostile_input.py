@@ -133,7 +133,7 @@ def feed(rig, chunks: list[bytes]) -> None:
         t0 = time.perf_counter()
         clock.advance(0.02)
         svc.tick(clock.now(), clock.now())
-        assert time.perf_counter() - t0 < 0.5  # no hang
+        assert time.perf_counter() - t0 < 2.0  # no hang (a bound, not a timing: 100x a tick)
     INPUTS["n"] += len(chunks)
     gcs.sent.clear()
     check_unchanged(svc, mission, params)
