@@ -190,10 +190,7 @@ def fly(m: Mission, case: PlantCase, workdir: Path, timeout_s: float = 240.0,
         gcs = GroundStation(gport, harness=h)
         try:
             gcs.wait_heartbeat()
-            defaults = ParamStore().snapshot()
-            for name, v in vals.items():
-                if v != defaults[name]:
-                    gcs.ensure_param(name, v)
+            gcs.ensure_params(vals)
             gcs.upload(m.items(case.eps_m))
             gcs.set_mode(modes.AUTO)
             gcs.arm()

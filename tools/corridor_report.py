@@ -63,10 +63,7 @@ def drive(items: list[MissionItem], vals: dict[str, float], plant: str, workdir:
         gcs = GroundStation(gport, harness=h)
         try:
             gcs.wait_heartbeat()
-            defaults = ParamStore().snapshot()
-            for name, v in vals.items():
-                if v != defaults[name]:
-                    gcs.ensure_param(name, v)
+            gcs.ensure_params(vals)
             gcs.upload(items)
             gcs.set_mode(modes.AUTO)
             gcs.arm()

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.core.geo import latlon_to_ned
 from vfo_rt.mission.items import GLOBAL_FRAMES, LOCAL_FRAMES, MissionItem
+from vfo_rt.mission.route import RouteError
 
 CMD_RETURN = mav.MAV_CMD_NAV_FENCE_RETURN_POINT  # 5000
 CMD_POLY_INC = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION  # 5001
@@ -39,14 +40,9 @@ MAX_ITEMS = 1000  # bounds the per-tick breach test and the upload check (ArduPi
 _CHUNK = 4096  # points per block in the vectorised tests (bounds the points x edges arrays)
 
 
-class FenceError(ValueError):
-    """A fence that can't be taken: `result` is the MAV_MISSION_RESULT to answer with."""
-
-    def __init__(self, seq: int | None, result: int, message: str) -> None:
-        self.seq = seq
-        self.result = result
-        self.message = message
-        super().__init__(message if seq is None else f"item {seq}: {message}")
+class FenceError(RouteError):
+    """A fence that can't be taken: `result` is the MAV_MISSION_RESULT to answer with (a
+    RouteError of the fence, refused in its own words)."""
 
     @property
     def refusal(self) -> str:

@@ -357,14 +357,7 @@ def format_plan(items: Iterable[MissionItem], cruise_speed_mps: float | None = N
 
 def read_mission_file(path: str | Path) -> list[MissionItem]:
     """Read WPL or .plan, chosen by content (a JSON object is a plan), not by extension."""
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise MissionFileError(source, "not a text file (invalid UTF-8)") from None
-    if text.lstrip().startswith("{"):
-        return parse_plan(text, source)
-    return parse_wpl(text, source)
+    return read_plan_file(path)[0]
 
 
 def read_plan_file(path: str | Path) -> tuple[list[MissionItem], list[MissionItem] | None]:

@@ -160,7 +160,7 @@ class Fencing:
         """After a change the upload check did not see (the fence turned on, controller
         parameters): say if the mission's predicted path now leaves the fence. It is not
         undone; the fence job stops the rover where a breach happens."""
-        if self.fence_enabled and self.route is not None:
+        if self.fence_enabled and not self.fence.empty and self.route is not None:
             breach = self._path_breach(self._active_prepared(fresh=True), self.fence)
             if breach is not None:
                 self._outbox += statustext(

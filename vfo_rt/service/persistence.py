@@ -54,12 +54,8 @@ class Persistence:
         if not isinstance(saved, dict):
             return None
         try:
-            origin = saved.get("origin")
-            latlon = (float(origin[0]), float(origin[1])) if origin else None
-            if latlon is not None and not valid_origin(*latlon):
-                latlon = None  # a damaged state file: wait for the firmware's
+            items, latlon = _items_and_origin(saved)
             set_origin(latlon)
-            items = [MissionItem(**d) for d in saved.get("items", [])]
             current = int(saved.get("current", 0))
             route = validate(items)
         except (TypeError, ValueError, IndexError, MissionRejected) as exc:
@@ -79,11 +75,7 @@ class Persistence:
         if not isinstance(saved, dict):
             return None
         try:
-            origin = saved.get("origin")
-            latlon = (float(origin[0]), float(origin[1])) if origin else None
-            if latlon is not None and not valid_origin(*latlon):
-                latlon = None
-            items = [MissionItem(**d) for d in saved.get("items", [])]
+            items, latlon = _items_and_origin(saved)
         except (TypeError, ValueError, IndexError) as exc:
             log.warning("stored fence not restored: %s", exc)
             return None
@@ -96,3 +88,13 @@ class Persistence:
     def close(self) -> None:
         if self._saver is not None:
             self._saver.close()
+
+
+def _items_and_origin(saved: dict) -> tuple[list[MissionItem], Origin | None]:
+    """A stored plan's items and origin; raises TypeError/ValueError/IndexError when damaged.
+    An invalid origin reads as none: wait for the firmware's."""
+    origin = saved.get("origin")
+    latlon = (float(origin[0]), float(origin[1])) if origin else None
+    if latlon is not None and not valid_origin(*latlon):
+        latlon = None
+    return [MissionItem(**d) for d in saved.get("items", [])], latlon

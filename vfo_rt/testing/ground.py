@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.cli import mission_client
+from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mission.items import MissionItem
 from vfo_rt.testing.harness import LO, Harness
 
@@ -207,6 +208,13 @@ class GroundStation:
         if abs(m.param_value - value) > 1e-6:
             raise GcsError(f"{name} refused: still {m.param_value:g}")
         return m
+
+    def ensure_params(self, values: Mapping[str, float]) -> None:
+        """ensure_param() for each value that is not the service's default already."""
+        defaults = ParamStore().snapshot()
+        for name, v in values.items():
+            if v != defaults[name]:
+                self.ensure_param(name, v)
 
     def get_param(self, name: str, tries: int | None = None,
                   timeout: float | None = None) -> Any | None:
