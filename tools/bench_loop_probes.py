@@ -21,7 +21,13 @@ from tools.bench_loop_runs import (
 def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
     """Where the loop's CPU goes, per tick: (CPU us per tick of the tick's parts, the reads
     between ticks, the clock's waiting and spinning and the rest, measured by wrapping them
-    with thread_time(); cProfile's split by category from a second run, as text)."""
+    with thread_time(); cProfile's split by category from a second run, as text).
+
+    The control job is measured on alternate ticks: on the even ones its inner parts (the
+    controller step, the setpoint's build, its encode + send) are wrapped too; on the odd ones
+    nothing inside the job is, so its own figure carries no probe. "Beyond" is the odd ticks'
+    job less the even ticks' inner parts, each of those less one empty probe window (two
+    thread_time calls back to back, timed on the same ticks, as cold as the parts)."""
     import cProfile
     import pstats
 
@@ -31,8 +37,11 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
         svc, sink = _rig(procs, rate_hz, Path(tmp))
         try:
             acc: dict[str, float] = {}
-            state = {"in_tick": False, "clock_depth": 0}
+            state = {"in_tick": False, "clock_depth": 0, "probed": False}
             cpu = time.thread_time
+
+            def add(key: str, v: float) -> None:
+                acc[key] = acc.get(key, 0.0) + v
 
             def timed(name: str, fn: Any, where: str = "") -> Any:
                 def wrapper(*args: Any) -> Any:
@@ -40,9 +49,8 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
                     try:
                         return fn(*args)
                     finally:
-                        key = (f"tick: {name}" if state["in_tick"] else f"between ticks: {name}"
-                               ) if where == "both" else name
-                        acc[key] = acc.get(key, 0.0) + cpu() - t0
+                        add((f"tick: {name}" if state["in_tick"] else f"between ticks: {name}"
+                             ) if where == "both" else name, cpu() - t0)
                 return wrapper
 
             def clock_fn(fn: Any) -> Any:  # outermost call only (wait_readable calls sleep_until)
@@ -54,50 +62,93 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
                     finally:
                         state["clock_depth"] -= 1
                         if state["clock_depth"] == 0:
-                            k = "between ticks: select + spin (WallClock)"
-                            acc[k] = acc.get(k, 0.0) + cpu() - t0
+                            add("between ticks: select + spin (WallClock)", cpu() - t0)
                 return wrapper
 
-            def tick_fn(fn: Any) -> Any:
-                def wrapper(*args: Any) -> Any:
-                    state["in_tick"] = True
-                    t0 = cpu()
-                    try:
-                        return fn(*args)
-                    finally:
-                        state["in_tick"] = False
-                        acc["tick total"] = acc.get("tick total", 0.0) + cpu() - t0
-                return wrapper
+            inner = {  # the control job's parts, wrapped on the even ticks only
+                "setpoint": timed("control job: build setpoint", svc.fw.setpoint),
+                "send": timed("control job: encode + send setpoint", svc.vehicle.send),
+            }
+            real_tick = svc.tick
+
+            def tick(*args: Any) -> Any:
+                s0 = cpu()  # swapping the probes in or out: charged to the probe, not the loop
+                probed = state["probed"] = not state["probed"]
+                real_ctl = svc.ctl._ctl if isinstance(svc.ctl, _TimedController) else svc.ctl
+                if probed:
+                    svc.fw.setpoint = inner["setpoint"]
+                    svc.vehicle.send = inner["send"]
+                    if real_ctl is not None:
+                        svc.ctl = _TimedController(real_ctl, timed(
+                            "control job: controller step", real_ctl.step))
+                    e0 = cpu()
+                    add("probe: empty window", cpu() - e0)
+                else:
+                    svc.fw.__dict__.pop("setpoint", None)
+                    svc.vehicle.__dict__.pop("send", None)
+                    svc.ctl = real_ctl
+                state["in_tick"] = True
+                add("probe: swaps", cpu() - s0)
+                t0 = cpu()
+                try:
+                    return real_tick(*args)
+                finally:
+                    state["in_tick"] = False
+                    add("tick total", cpu() - t0)
+                    if isinstance(svc.ctl, _TimedController):  # a re-plan may have replaced it
+                        svc.ctl = svc.ctl._ctl
 
             svc.read_links = timed("read_links (poll, decode, dispatch)", svc.read_links, "both")
-            # inside the control job: the controller step, and building + sending the setpoint
-            svc.fw.setpoint = timed("control job: build setpoint", svc.fw.setpoint)
-            svc.vehicle.send = timed("control job: encode + send setpoint", svc.vehicle.send)
-            real_ctl = svc.ctl
-            svc.ctl = _TimedController(real_ctl, timed("control job: controller step",
-                                                       real_ctl.step))
             for e in svc.sched.entries:
-                e.fn = timed(f"tick: job {e.task.name}", e.fn)
-            svc.tick = tick_fn(svc.tick)
+                if e.task.name != "control":
+                    e.fn = timed(f"tick: job {e.task.name}", e.fn)
+                    continue
+
+                def control(*args: Any, job: Any = e.fn) -> Any:  # one probe layer only
+                    t0 = cpu()
+                    try:
+                        return job(*args)
+                    finally:
+                        dt = cpu() - t0
+                        add("tick: job control", dt)
+                        add("control job, probed ticks" if state["probed"]
+                            else "control job, unprobed ticks", dt)
+                e.fn = control
+            svc.tick = tick
             svc.wall.wait_readable = clock_fn(svc.wall.wait_readable)
             svc.wall.sleep_until = clock_fn(svc.wall.sleep_until)
             n = round(seconds * rate_hz)
             c0 = cpu()
             svc.run(None, max_ticks=svc.counters.ticks + n)
             total = cpu() - c0
+            n_probed, n_plain = (n + 1) // 2, n // 2
             parts = {k: v for k, v in acc.items() if k.startswith("tick: ")}
-            out = {k: v / n * 1e6 for k, v in acc.items()}
+            out = {k: v / n * 1e6 for k, v in acc.items() if not k.startswith("probe: ")
+                   and not k.startswith("control job")}
             out["tick: rest (scheduler, flush)"] = (acc["tick total"] - sum(parts.values())) / n * 1e6
             out["loop bookkeeping (stats, deadlines, phase lock)"] = (
-                total - acc["tick total"] - sum(v for k, v in acc.items()
-                                                if k.startswith("between ticks"))) / n * 1e6
-            out["all"] = total / n * 1e6
-            inner = sum(v for k, v in out.items() if k.startswith("control job: "))
+                total - acc["tick total"] - acc.get("probe: swaps", 0.0)
+                - sum(v for k, v in acc.items() if k.startswith("between ticks"))) / n * 1e6
+            out["all"] = (total - acc.get("probe: swaps", 0.0)) / n * 1e6
+            empty = acc.get("probe: empty window", 0.0) / max(n_probed, 1) * 1e6
+            names = ("control job: controller step", "control job: build setpoint",
+                     "control job: encode + send setpoint")
+            for k in names:  # per probed tick, less the probe's own window
+                out[k] = max(acc.get(k, 0.0) / max(n_probed, 1) * 1e6 - empty, 0.0)
+            out["tick: job control"] = acc.get("control job, unprobed ticks", 0.0) / max(
+                n_plain, 1) * 1e6
+            out["control job with the probes inside it (probed ticks)"] = acc.get(
+                "control job, probed ticks", 0.0) / max(n_probed, 1) * 1e6
+            out["probe: empty thread_time window"] = empty
             out["control job beyond the controller step and the setpoint's build/encode/send"
-                ] = out["tick: job control"] - inner
+                ] = out["tick: job control"] - sum(out[k] for k in names)
             del svc.read_links, svc.tick, svc.wall.wait_readable, svc.wall.sleep_until
-            del svc.fw.setpoint, svc.vehicle.send
-            svc.ctl = real_ctl
+            svc.fw.__dict__.pop("setpoint", None)
+            svc.vehicle.__dict__.pop("send", None)
+            if isinstance(svc.ctl, _TimedController):
+                svc.ctl = svc.ctl._ctl
+            for e in svc.sched.entries:
+                e.fn = e.task.job
             prof = cProfile.Profile(time.process_time)
             prof.enable()
             svc.run(None, max_ticks=svc.counters.ticks + n)

@@ -1,4 +1,4 @@
-"""The wall-clock loop's phase lock, as arithmetic (no clock, no sockets)."""
+"""The wall-clock loop's phase lock and spin margin, as arithmetic (no clock, no sockets)."""
 
 from __future__ import annotations
 
@@ -57,3 +57,74 @@ def test_shift_never_puts_the_next_deadline_in_the_past():
     assert dl.next() == pytest.approx(0.205) and dl.next() > 0.19
     _shift_grid(dl, 0.004, now=0.19)
     assert dl.next() == pytest.approx(0.209)
+
+
+def _lates_us(n: int, seed: int = 17) -> list[float]:
+    """Wake-up latencies like a 2-vCPU VM's: 85-125 us, every 50th one 300 us."""
+    rng = random.Random(seed)
+    return [300.0 if k % 50 == 49 else rng.uniform(85.0, 125.0) for k in range(n)]
+
+
+def test_wake_margin_follows_the_machines_latency_quantile():
+    from vfo_rt.service.loop import WakeMargin
+
+    w = WakeMargin(max_s=150e-6, min_s=30e-6, guard_s=10e-6, p=0.75, step_s=2e-6)
+    lates = _lates_us(4000)
+    for late in lates:
+        w.woke(late * 1e-6)
+    tail = sorted(lates[-1000:])
+    p75 = tail[749]
+    assert abs(w.latency_s * 1e6 - p75) < 6.0, (w.latency_s, p75)
+    assert w.margin_s == pytest.approx(w.latency_s + 10e-6)
+    # wakes past the deadline: at most 1 - p of them (here the 300 us ones, 2 %); and the
+    # spin is shorter than the fixed margin's by most of the distance from its p75 to 150 us
+    late_share = sum(1 for x in lates[-1000:] if x * 1e-6 > w.margin_s) / 1000
+    assert late_share <= 0.25
+    assert w.margin_s < 130e-6
+
+
+def test_wake_margin_stays_within_its_bounds_and_recovers():
+    from vfo_rt.service.loop import WakeMargin
+
+    w = WakeMargin(max_s=150e-6, min_s=30e-6, guard_s=10e-6, p=0.75, step_s=2e-6)
+    assert w.margin_s == 150e-6  # before any evidence: the fixed margin
+    for _ in range(2000):
+        w.woke(0.0)  # a clock that wakes exactly on time (SimClock)
+    assert w.margin_s == 30e-6
+    for _ in range(400):
+        w.woke(5e-3)  # the machine got slow: back to the cap, never beyond
+    assert w.margin_s == 150e-6
+
+
+def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
+    import gc
+    from types import SimpleNamespace
+
+    from vfo_rt.io.clock import SimClock
+    from vfo_rt.service.loop import Loop
+
+    seen: list[int] = []
+
+    class Host:
+        wall = SimClock()
+        rate_hz = 100.0
+        counters = SimpleNamespace(ticks=0, exceptions=0)
+        fw = SimpleNamespace(odom_seq=0, odom=None)
+
+        def fds(self) -> list[int]:
+            return []
+
+        def read_links(self, wall_s, ready=None) -> bool:
+            return False
+
+        def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
+            self.counters.ticks += 1
+
+        def tick(self, loop_s, wall_s) -> None:
+            seen.append(gc.get_freeze_count())
+            self.step(loop_s, wall_s, read=True)
+
+    assert gc.get_freeze_count() == 0
+    Loop(Host(), phase_lock=False).run(False, max_ticks=3)
+    assert len(seen) == 3 and min(seen) > 0
+    assert gc.get_freeze_count() == 0

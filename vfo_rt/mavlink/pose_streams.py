@@ -169,7 +169,7 @@ class StreamNegotiator:
 
     def on_sample(self, wall_s: float, t_ms: int) -> None:
         w = self._window
-        if self.settled and not self._measuring:
+        if not self._measuring and self.settled:  # the flag first: settled walks every stream
             self._measuring = True
             w.clear()  # samples from before the grant would lower the rate measured
         if w and t_ms <= w[-1][1]:
@@ -180,7 +180,7 @@ class StreamNegotiator:
         n, dw, db = len(w) - 1, w[-1][0] - w[0][0], (w[-1][1] - w[0][1]) * 1e-3
         if n >= MEASURE_MIN_SAMPLES and dw >= MEASURE_S and db > 0:
             self.rates = Rates(n / db, n / dw, db / dw)
-            if self.settled and not self.announced:
+            if not self.announced and self.settled:
                 self.announced = True
                 self.texts += self.report()
 

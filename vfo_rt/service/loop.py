@@ -12,11 +12,13 @@ sped up or lockstep); ground-station jobs keep running on the wall clock when od
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
 from collections import deque
-from collections.abc import Collection
+from collections.abc import Collection, Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from vfo_rt.io.clock import Clock, Deadlines, LoopStats
@@ -55,9 +57,52 @@ class Host(Protocol):
     def tick(self, loop_s: float, wall_s: float) -> None: ...  # step(read=True)
 
 
-SPIN_MARGIN_S = 0.00015  # the last stretch before a deadline is spun, not slept (precision)
+SPIN_MARGIN_S = 0.00015  # at most this last stretch before a deadline is spun, not slept
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
 WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
+PHASE_CHECK_TICKS = 10  # the phase lock's estimate is looked at every this many ticks
+
+
+@contextmanager
+def start_up_objects_frozen() -> Iterator[None]:
+    """While the loop runs, the objects made before it (pymavlink's dialect, the mission and
+    its prediction: ~40,000) are kept out of the cyclic collector's walks (gc.freeze): a full
+    collection over them takes ~10 ms, a whole period at 100 Hz, and would fall on a tick.
+    What the loop allocates is still collected as usual; on return they are handed back."""
+    if not gc.isenabled():
+        yield
+        return
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+class WakeMargin:
+    """How long before a deadline the loop stops sleeping and spins instead: a running estimate
+    of this machine's wake-up latency (quantile `p` of how late timed waits return, tracked by
+    steps of `step_s`, O(1) per wait), plus `guard_s`, within [min_s, max_s].
+
+    Every microsecond spun is a microsecond of CPU; every wake-up later than the deadline is
+    a late tick. A fixed margin is sized for the worst machine; this one follows the one it is
+    on (on a 2-vCPU VM, waits return 90-120 us late; a bare-metal board wakes sooner)."""
+
+    def __init__(self, max_s: float = SPIN_MARGIN_S, min_s: float = 0.00003,
+                 guard_s: float = 0.00001, p: float = 0.75, step_s: float = 0.000002) -> None:
+        self.max_s, self.min_s, self.guard_s = max_s, min_s, guard_s
+        self.up_s, self.down_s = step_s * p, step_s * (1.0 - p)
+        self.latency_s = max_s - guard_s  # the estimate; starts at the fixed margin's
+        self.margin_s = max_s
+
+    def woke(self, late_s: float) -> None:
+        """A timed wait (not one ended by data) returned late_s after the time asked."""
+        q = self.latency_s
+        q = q + self.up_s if late_s > q else q - self.down_s
+        self.latency_s = q
+        m = q + self.guard_s
+        self.margin_s = self.max_s if m > self.max_s else (self.min_s if m < self.min_s else m)
 
 
 class PhaseLock:
@@ -118,12 +163,14 @@ class Loop:
         self.stats = LoopStats(1.0 / host.rate_hz)
         self.deadlines: Deadlines | None = None  # the wall-clock grid, once running
         self.phase_lock: PhaseLock | None = None
+        self.wake: WakeMargin | None = None  # the wall-clock loop's spin margin, once running
 
     def run(self, vehicle_clock: bool, stop: Any = None, max_ticks: int | None = None) -> None:
-        if vehicle_clock:
-            self.run_vehicle_clock(stop, max_ticks)
-        else:
-            self.run_wall(stop, max_ticks)
+        with start_up_objects_frozen():
+            if vehicle_clock:
+                self.run_vehicle_clock(stop, max_ticks)
+            else:
+                self.run_wall(stop, max_ticks)
 
     def _stopped(self, stop: Any, max_ticks: int | None) -> bool:
         return (stop is not None and stop.is_set()) or (
@@ -137,20 +184,25 @@ class Loop:
         self.stats.deadlines = dl
         lock = self.phase_lock = PhaseLock(T) if self.use_phase_lock else None
         waitable = hasattr(wall, "wait_readable")
+        check_in = PHASE_CHECK_TICKS
+        wake = self.wake = WakeMargin()
         while not self._stopped(stop, max_ticks):
             target = dl.next()
+            until = target - wake.margin_s  # sleep until here, spin the rest
             while True:  # wait for the deadline, reading what arrives meanwhile
                 now = wall.now()
-                if now >= target - SPIN_MARGIN_S:
+                if now >= until:
                     break
                 fds = svc.fds()
                 if fds and waitable:
-                    ready = wall.wait_readable(fds, target - SPIN_MARGIN_S)  # type: ignore[attr-defined]
+                    ready = wall.wait_readable(fds, until)  # type: ignore[attr-defined]
                     if ready:
                         if svc.read_links(wall.now(), ready) and lock is not None:
                             lock.arrival(svc.fw.odom.wall_s, dl.t0_s)
+                    else:
+                        wake.woke(wall.now() - until)
                 else:
-                    wall.sleep_until(target - SPIN_MARGIN_S)
+                    wall.sleep_until(until)
             wall.sleep_until(target)
             start = wall.now()
             try:
@@ -161,8 +213,11 @@ class Loop:
             end = wall.now()
             self.stats.record(start - target, end - start)
             dl.after_tick(end)
-            if lock is not None and (delta := lock.correction()) is not None:
-                _shift_grid(dl, delta, wall.now())
+            check_in -= 1
+            if lock is not None and check_in <= 0:  # the estimate moves slowly: not every tick
+                check_in = PHASE_CHECK_TICKS
+                if (delta := lock.correction()) is not None:
+                    _shift_grid(dl, delta, wall.now())
 
     def run_vehicle_clock(self, stop: Any = None, max_ticks: int | None = None) -> None:
         svc = self.host
