@@ -114,6 +114,9 @@ def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
         def fds(self) -> list[int]:
             return []
 
+        def stamped_fd(self) -> int | None:
+            return None
+
         def read_links(self, wall_s, ready=None) -> bool:
             return False
 

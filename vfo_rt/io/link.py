@@ -172,11 +172,20 @@ class Link:
         self._to: Any = None  # the one peer the frame being sent goes to (None: all)
         self._announce = False
         self._rxview = memoryview(bytearray(RX_CHUNK))  # reused by every read: no per-poll alloc
+        # time.monotonic() at which the kernel received the newest bytes read, for transports
+        # that say (arrival_stamps True: TCP client on Linux); None until then
+        self.rx_stamp_s: float | None = None
         # The log tells each change of state once, never each retry: reasons told while down.
         self._told: set[str] = set()
         self._down_since: float | None = None  # time.monotonic() when it went down
 
     # --- public API ------------------------------------------------------------------------------
+    @property
+    def arrival_stamps(self) -> bool:
+        """True when each read notes the kernel's receive time in rx_stamp_s, so a caller need
+        not wake up on arrival to know when data came."""
+        return False
+
     def fileno(self) -> int | None:
         """An fd that turns readable when poll() has work; None while nothing can arrive."""
         return None

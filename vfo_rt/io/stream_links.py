@@ -8,6 +8,8 @@ import errno
 import os
 import select
 import socket
+import struct
+import sys
 import termios
 import time
 from typing import Any
@@ -127,6 +129,14 @@ class _RetryingStreamLink(Link):
         raise NotImplementedError
 
 
+# Linux's receive time stamps (socket(7)): each recvmsg() carries the kernel's CLOCK_REALTIME
+# receive time of the newest segment read. Not in Python's socket module; the same number on
+# x86, ARM and RISC-V.
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
+_ANC_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
 class TcpClientLink(_RetryingStreamLink):
     def __init__(
         self, url: str, family: int, addr: tuple, source_system: int, source_component: int
@@ -142,6 +152,13 @@ class TcpClientLink(_RetryingStreamLink):
         s = socket.socket(self._family, socket.SOCK_STREAM)
         s.setblocking(False)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small frames at high rate
+        self._stamps = False
+        if sys.platform.startswith("linux"):
+            try:
+                s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self._stamps = True
+            except OSError:
+                pass
         self._sock = s
         self._connect_deadline = None
         err = s.connect_ex(self._addr)
@@ -185,8 +202,20 @@ class TcpClientLink(_RetryingStreamLink):
         self._connected_now()
         return True
 
+    @property
+    def arrival_stamps(self) -> bool:
+        return self._stamps and self._st is not None
+
     def _read(self, st: _Stream, n: int) -> Any:
-        return self._rxview[: st.obj.recv_into(self._rxview, n)]
+        if not self._stamps:
+            return self._rxview[: st.obj.recv_into(self._rxview, n)]
+        got, anc, _flags, _addr = st.obj.recvmsg_into((self._rxview[:n],), _ANC_BYTES)
+        for level, kind, data in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+                sec, ns = _TIMESPEC.unpack_from(data)
+                # the kernel's wall-clock time, moved onto the monotonic clock
+                self.rx_stamp_s = sec + ns * 1e-9 + (time.monotonic() - time.time())
+        return self._rxview[:got]
 
     def _close_transport(self) -> None:
         if self._sock is not None:

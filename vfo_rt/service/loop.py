@@ -51,6 +51,7 @@ class Host(Protocol):
     def fw(self) -> _Firmware: ...
 
     def fds(self) -> list[int]: ...
+    def stamped_fd(self) -> int | None: ...  # a link whose reads carry arrival times
     def read_links(self, wall_s: float, ready: Collection[int] | None = None) -> bool: ...
     def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True,
              read: bool = False) -> None: ...
@@ -64,15 +65,17 @@ PHASE_CHECK_TICKS = 10  # the phase lock's estimate is looked at every this many
 
 
 @contextmanager
-def start_up_objects_frozen() -> Iterator[None]:
+def start_up_objects_frozen(collect: bool = True) -> Iterator[None]:
     """While the loop runs, the objects made before it (pymavlink's dialect, the mission and
     its prediction: ~40,000) are kept out of the cyclic collector's walks (gc.freeze): a full
     collection over them takes ~10 ms, a whole period at 100 Hz, and would fall on a tick.
-    What the loop allocates is still collected as usual; on return they are handed back."""
+    collect: collect first (~10 ms), so that no garbage is kept. What the loop allocates is
+    still collected as usual; on return the frozen objects are handed back."""
     if not gc.isenabled():
         yield
         return
-    gc.collect()
+    if collect:
+        gc.collect()
     gc.freeze()
     try:
         yield
@@ -164,9 +167,12 @@ class Loop:
         self.deadlines: Deadlines | None = None  # the wall-clock grid, once running
         self.phase_lock: PhaseLock | None = None
         self.wake: WakeMargin | None = None  # the wall-clock loop's spin margin, once running
+        self._collected = False  # the first run collects before freezing; later ones need not
 
     def run(self, vehicle_clock: bool, stop: Any = None, max_ticks: int | None = None) -> None:
-        with start_up_objects_frozen():
+        # Collected once: a run() that follows another keeps the grid's phase (~10 ms otherwise)
+        first, self._collected = not self._collected, True
+        with start_up_objects_frozen(collect=first):
             if vehicle_clock:
                 self.run_vehicle_clock(stop, max_ticks)
             else:
@@ -189,11 +195,16 @@ class Loop:
         while not self._stopped(stop, max_ticks):
             target = dl.next()
             until = target - wake.margin_s  # sleep until here, spin the rest
+            # The firmware's samples wake the loop only where their arrival time is known no
+            # other way; where the kernel stamps it, the tick reads them (one wake-up fewer).
+            stamped = svc.stamped_fd()
             while True:  # wait for the deadline, reading what arrives meanwhile
                 now = wall.now()
                 if now >= until:
                     break
                 fds = svc.fds()
+                if stamped is not None:
+                    fds = [fd for fd in fds if fd != stamped]
                 if fds and waitable:
                     ready = wall.wait_readable(fds, until)  # type: ignore[attr-defined]
                     if ready:
@@ -202,9 +213,10 @@ class Loop:
                     else:
                         wake.woke(wall.now() - until)
                 else:
-                    wall.sleep_until(until)
+                    wall.sleep_until(until)  # spins to `until` itself: no latency to learn
             wall.sleep_until(target)
             start = wall.now()
+            seq = svc.fw.odom_seq
             try:
                 svc.tick(start, start)
             except Exception:
@@ -213,6 +225,8 @@ class Loop:
             end = wall.now()
             self.stats.record(start - target, end - start)
             dl.after_tick(end)
+            if lock is not None and svc.fw.odom_seq != seq and stamped is not None:
+                lock.arrival(svc.fw.odom.wall_s, dl.t0_s)  # read by the tick, stamped on arrival
             check_in -= 1
             if lock is not None and check_in <= 0:  # the estimate moves slowly: not every tick
                 check_in = PHASE_CHECK_TICKS

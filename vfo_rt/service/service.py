@@ -347,8 +347,12 @@ class Service(Pilot):
         fw = self.fw
         debug = self._debug
         vfd = self.vehicle.fileno() if ready is not None else None
-        for m in self.vehicle.poll(wall_s, readable=vfd is None or ready is None or vfd in ready):
-            if fw.handle(m, wall_s):
+        msgs = self.vehicle.poll(wall_s, readable=vfd is None or ready is None or vfd in ready)
+        fw_s = wall_s  # when the firmware's data came: the kernel's stamp, where it gives one
+        if msgs and (st := self.vehicle.rx_stamp_s) is not None and wall_s - 1.0 < st <= wall_s:
+            fw_s = st
+        for m in msgs:
+            if fw.handle(m, fw_s):
                 new_odom = True
             if debug:
                 log_protocol("from", f"firmware {m.get_srcSystem()}/{m.get_srcComponent()}", m)
@@ -408,6 +412,12 @@ class Service(Pilot):
             if fd is not None:
                 fds.append(fd)
         return fds
+
+    def stamped_fd(self) -> int | None:
+        """The firmware link's fd when its reads carry the kernel's arrival times (TCP on
+        Linux): the wall-clock loop then need not wake up for its data, the tick reads it."""
+        v = self.vehicle
+        return v.fileno() if v.arrival_stamps else None
 
     def close(self) -> None:
         if self._planner is not None:  # an upload still being planned is dropped, unanswered
