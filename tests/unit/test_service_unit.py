@@ -316,6 +316,29 @@ def test_request_message_and_intervals(rig: Rig):
     assert [t.text for t in r.msgs("STATUSTEXT", mark)] == ["Bad message interval"]
 
 
+def test_default_streams_keep_their_rates_and_a_faster_one_starts_at_once(rig: Rig):
+    r = rig
+    r.tick(50)
+    mark = len(r.got)
+    r.tick(100)  # 2 s at 50 Hz; the telemetry job skips the runs when nothing is due
+    counts = {t: len(r.msgs(t, mark)) for t in ("LOCAL_POSITION_NED", "ATTITUDE",
+                                                 "GLOBAL_POSITION_INT", "SYS_STATUS")}
+    assert counts == {"LOCAL_POSITION_NED": 20, "ATTITUDE": 20, "GLOBAL_POSITION_INT": 10,
+                      "SYS_STATUS": 2}, counts
+    # asked for 50 Hz just after a 10 Hz run: it goes out in the ticks that follow, not only
+    # at the next 10 Hz slot 100 ms later
+    for _ in range(10):
+        mark = len(r.got)
+        r.tick(1)
+        if r.msgs("LOCAL_POSITION_NED", mark):
+            break
+    mark = len(r.got)
+    assert r.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_SYS_STATUS,
+                     20000, ticks=2).result == ACC
+    assert len(r.msgs("SYS_STATUS", mark)) >= 1
+    assert r.msgs("LOCAL_POSITION_NED", mark) == []  # still inside the 10 Hz streams' gap
+
+
 def test_unknown_command_is_unsupported(rig: Rig):
     for cmd in (mav.MAV_CMD_NAV_TAKEOFF, 31000, mav.MAV_CMD_DO_REPOSITION):
         assert rig.command(cmd).result == UNS
@@ -542,6 +565,21 @@ def test_firmware_clock_going_back_is_a_reboot(loaded: Rig):
     r.tick(3)
     assert not r.svc.armed
     assert "Firmware restarted" in r.texts()
+
+
+def test_a_reboot_read_with_its_disarmed_heartbeat_is_told_as_a_reboot(loaded: Rig):
+    r = driving(loaded)
+    mark = len(r.got)
+    r.sim.now_ms = 0  # rebooted between two reads: clock back to 0, disarmed
+    r.sim.armed = False
+    # everything due at once, the disarmed HEARTBEAT ahead of the sample that shows the reboot
+    hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+    r.sim.streams._next = {hb: 0, **dict.fromkeys(r.sim.streams._next, 0)}
+    r.tick(3)
+    assert not r.svc.armed
+    texts = r.texts(mark)
+    assert "Disarmed: firmware restarted" in texts, texts
+    assert not any("firmware disarmed" in t for t in texts), texts
 
 
 # ---- missions and parameters while driving --------------------------------------------------

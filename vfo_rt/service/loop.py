@@ -2,9 +2,11 @@
 
 Wall clock: ticks on deadlines t0 + k*T of the monotonic clock (no drift; an overrun skips to
 the next grid point, never a burst of catch-up ticks). Between deadlines the loop waits in
-select() on every link and handles what arrives at once. With phase lock on, the grid is
-placed `lead_s` after odometry arrivals, so each tick acts on a sample that is a fraction of
-a millisecond old instead of up to a whole period.
+select() on the links and handles what arrives at once, except the firmware's when the
+kernel stamps its reads (the tick reads it, with the time it came). With phase lock on, the
+grid is placed `lead_s` after odometry arrivals, so each tick acts on a sample that is a
+fraction of a millisecond old instead of up to a whole period. The last stretch before a
+deadline is spun, as long as this machine's wake-up latency needs (WakeMargin).
 
 Vehicle clock: one tick per new odometry sample at the firmware's time stamp (real time,
 sped up or lockstep); ground-station jobs keep running on the wall clock when odometry stops.

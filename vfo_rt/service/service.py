@@ -310,6 +310,8 @@ class Service(Pilot):
 
     def _on_fw_events(self) -> None:
         events, self.fw.events = self.fw.events, []
+        if fwe.EV_RESTARTED in events:  # a reboot explains what came with it (it disarmed)
+            events.sort(key=lambda ev: ev != fwe.EV_RESTARTED)
         for ev in events:
             if ev == fwe.EV_RESTARTED:
                 self._outbox += statustext(SEV_WARN, "Firmware restarted")

@@ -88,19 +88,26 @@ class Streams:
         }
         self.intervals = dict(DEFAULT_STREAMS)  # s; inf: off
         self._next: dict[int, float] = {}
+        self._due_s = -math.inf  # the earliest stream's next time: the job's quick way out
         self._stats_cache: dict[str, Any] = {}
         self._stats_at = -math.inf
 
     # ---- the job and the ground station's requests
     def job_telemetry(self, loop_s: float, wall_s: float) -> None:
+        if wall_s < self._due_s:
+            return  # (the job runs at 50 Hz, the fastest default stream at 10 Hz)
         builders = self.builders
+        nxt = self._next
+        earliest = math.inf
         for msg_id, interval in self.intervals.items():
             if interval == math.inf:
                 continue
-            due = self._next.get(msg_id, 0.0)
+            due = nxt.get(msg_id, 0.0)
             if wall_s < due:
+                earliest = min(earliest, due)
                 continue
-            self._next[msg_id] = wall_s + interval if wall_s - due > interval else due + interval
+            due = nxt[msg_id] = wall_s + interval if wall_s - due > interval else due + interval
+            earliest = min(earliest, due)
             m = builders[msg_id]()
             if m is None:
                 continue
@@ -110,6 +117,7 @@ class Streams:
                         link.send(x)
                 else:
                     link.send(m)
+        self._due_s = earliest
 
     def request_message(self, msg_id: int, dest: Peer) -> tuple[int, list[Outgoing]]:
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -138,6 +146,7 @@ class Streams:
         else:
             return DENIED, "Bad message interval"
         self._next.pop(msg_id, None)
+        self._due_s = -math.inf
         return ACCEPTED, ""
 
     # ---- loop statistics for the operator
