@@ -25,6 +25,7 @@ from typing import TextIO
 from firmware_sim.telemetry import MODE_GUIDED, MODE_NAMES
 from firmware_sim.transport import MavIO
 from firmware_sim.vehicle import Vehicle
+from vfo_rt.io.gc_freeze import start_up_objects_frozen
 
 _MAX_BURST = 20  # physics steps between input polls
 _MAX_LAG_S = 0.1  # wall-time lag beyond which real-time mode drops the backlog
@@ -71,7 +72,8 @@ class Runner:
             self.log.write("t,theta,x,y,u1,u2\n")
             self._log_row()
         self.io.send(self.v.start())
-        (self._run_lockstep if self.clock.lockstep else self._run_realtime)()
+        with start_up_objects_frozen():  # no 10 ms collection over them between two samples
+            (self._run_lockstep if self.clock.lockstep else self._run_realtime)()
         return 0
 
     def _done(self) -> bool:

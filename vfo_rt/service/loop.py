@@ -14,16 +14,15 @@ sped up or lockstep); ground-station jobs keep running on the wall clock when od
 
 from __future__ import annotations
 
-import gc
 import logging
 import math
 import time
 from collections import deque
-from collections.abc import Collection, Iterator
-from contextlib import contextmanager
+from collections.abc import Collection
 from typing import Any, Protocol
 
 from vfo_rt.io.clock import Clock, Deadlines, LoopStats
+from vfo_rt.io.gc_freeze import start_up_objects_frozen
 
 log = logging.getLogger("vfo_rt.service.loop")
 
@@ -64,25 +63,6 @@ SPIN_MARGIN_S = 0.00015  # at most this last stretch before a deadline is spun, 
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
 WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
 PHASE_CHECK_TICKS = 10  # the phase lock's estimate is looked at every this many ticks
-
-
-@contextmanager
-def start_up_objects_frozen(collect: bool = True) -> Iterator[None]:
-    """While the loop runs, the objects made before it (pymavlink's dialect, the mission and
-    its prediction: ~40,000) are kept out of the cyclic collector's walks (gc.freeze): a full
-    collection over them takes ~10 ms, a whole period at 100 Hz, and would fall on a tick.
-    collect: collect first (~10 ms), so that no garbage is kept. What the loop allocates is
-    still collected as usual; on return the frozen objects are handed back."""
-    if not gc.isenabled():
-        yield
-        return
-    if collect:
-        gc.collect()
-    gc.freeze()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
 
 
 class WakeMargin:
