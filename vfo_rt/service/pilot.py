@@ -461,4 +461,3 @@ class Pilot(Fencing, MissionPlanning):
 def _result_name(result: int) -> str:
     entry = mav.enums["MAV_RESULT"].get(result)
     return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"result {result}"
-

@@ -45,6 +45,7 @@ from vfo_rt.service.streams import Streams
 log = logging.getLogger("vfo_rt.service.service")
 
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
+STAMP_MAX_AGE_S = 1.0  # a kernel stamp older than this, or after the read, is not believed
 ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS",  # change -> re-plan
                           "VFO_CORRIDOR", "VFO_AUTO_ETA"})
 CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
@@ -351,7 +352,8 @@ class Service(Pilot):
         vfd = self.vehicle.fileno() if ready is not None else None
         msgs = self.vehicle.poll(wall_s, readable=vfd is None or ready is None or vfd in ready)
         fw_s = wall_s  # when the firmware's data came: the kernel's stamp, where it gives one
-        if msgs and (st := self.vehicle.rx_stamp_s) is not None and wall_s - 1.0 < st <= wall_s:
+        st = self.vehicle.rx_stamp_s if msgs else None
+        if st is not None and wall_s - STAMP_MAX_AGE_S < st <= wall_s:
             fw_s = st
         for m in msgs:
             if fw.handle(m, fw_s):
