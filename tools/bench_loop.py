@@ -43,6 +43,7 @@ from tools.bench_loop_probes import (
 )
 from tools.bench_loop_runs import (
     RATES,
+    READY,
     STALL_S,
     LoopRun,
     _naive_run,
@@ -283,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("rate_hz", type=float)
     f.add_argument("seconds", type=float)
     a = ap.parse_args(argv)
-    run = bare_clock_run(a.rate_hz, a.seconds)
+    run = bare_clock_run(a.rate_hz, a.seconds, on_start=lambda: print(READY, flush=True))
     print(json.dumps({k: v for k, v in asdict(run).items() if k != "floor"}))
     return 0
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -183,6 +184,10 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
                                 f"{seconds:g}"], stdout=subprocess.PIPE,
                                stderr=subprocess.DEVNULL, text=True) if floor else None
+            if bare is not None:
+                # Its start-up (the interpreter, numpy) takes a CPU for ~0.1 s: begin once it
+                # is looping, or the service's first ticks pay for it and the bare loop's not.
+                _await_ready(bare)
             with realtime(fifo):
                 st0 = host_steal_s()
                 w0, c0 = time.monotonic(), time.process_time()
@@ -196,11 +201,22 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
                           late=list(svc.loop.deadlines.recent_overruns), steal_s=st1 - st0)
             if bare is not None:
                 out, _ = bare.communicate(timeout=seconds + 30)
-                run.floor = LoopRun(**json.loads(out))
+                run.floor = LoopRun(**json.loads(out.strip().splitlines()[-1]))
             return run
         finally:
             svc.close()
             sink.close()
+
+
+READY = "looping"  # the bare loop process's first line, once its loop begins
+
+
+def _await_ready(p: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    assert p.stdout is not None
+    ready, _, _ = select.select([p.stdout], [], [], timeout_s)
+    line = p.stdout.readline().strip() if ready else ""
+    if line != READY:
+        raise RuntimeError(f"the bare clock loop did not start (said {line!r})")
 
 
 @contextmanager
@@ -247,14 +263,18 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
             sink.close()
 
 
-def bare_clock_run(rate_hz: float, seconds: float) -> LoopRun:
-    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O."""
+def bare_clock_run(rate_hz: float, seconds: float,
+                   on_start: Callable[[], None] | None = None) -> LoopRun:
+    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O.
+    on_start: called once set up, just before the first tick (the floor process says so)."""
     from vfo_rt.io.clock import Deadlines, LoopStats
     wall = WallClock()
     T = 1.0 / rate_hz
     n = round(seconds * rate_hz)
     stats = LoopStats(T, capacity=n)
     stalls: list[tuple[float, float]] = []
+    if on_start is not None:
+        on_start()
     w0, c0 = time.monotonic(), time.process_time()
     dl = stats.deadlines = Deadlines(T, wall.now())
     for _ in range(n):
