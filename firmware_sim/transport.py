@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import select
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from vfo_rt.io.links import Link, LinkObserver, open_link
@@ -78,13 +78,16 @@ class MavIO:
         for link in self.links:
             link.add_observer(self._joins)
 
-    def send(self, msgs: Iterable[Any], to: tuple[Link, Any] | None = None) -> None:
-        for msg in msgs:
-            if to is None:
-                for link in self.links:
-                    link.send(msg)
-            else:
-                to[0].send(msg, to=to[1])
+    def send(self, msgs: Sequence[Any], to: tuple[Link, Any] | None = None) -> None:
+        """msgs, in order, as one write per link (one step's sample and pose messages make one
+        TCP segment, so the reader wakes once for them)."""
+        if not msgs:
+            return
+        if to is None:
+            for link in self.links:
+                link.send_many(msgs)
+        else:
+            to[0].send_many(msgs, to=to[1])
 
     def pending_output(self) -> bool:
         """Some link holds a frame's tail that poll() must push out."""

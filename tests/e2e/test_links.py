@@ -467,3 +467,40 @@ def test_tcp_client_told_not_readable_skips_the_read_but_not_an_unsent_tail(open
     time.sleep(0.05)
     assert modes(c.poll(t, readable=False)) == [9] and not c._st.pending
     assert modes(collect(server, 1)) == [8]
+
+
+@pytest.mark.parametrize("scheme", ["tcp", "udp"])
+def test_send_many_writes_the_frames_at_once_and_tells_each(opened, scheme: str) -> None:
+    """One step's messages in one write: a UDP peer gets one datagram holding them all, a TCP
+    peer the same bytes; observers and counters still see each frame."""
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM if scheme == "udp" else socket.SOCK_STREAM)
+    raw.settimeout(2.0)
+    try:
+        raw.bind(("127.0.0.1", 0))
+        port = raw.getsockname()[1]
+        if scheme == "tcp":
+            raw.listen(1)
+            link = opened(f"tcp:127.0.0.1:{port}")
+            pump([link], lambda: link.connected)
+            peer, _ = raw.accept()
+            peer.settimeout(2.0)
+        else:
+            link = opened(f"udpout:127.0.0.1:{port}")
+            peer = raw
+        rec = Recorder()
+        link.add_observer(rec)
+        msgs = [heartbeat(link.mav, k) for k in (1, 2, 3)]
+        assert link.send_many(msgs)
+        data = peer.recv(65536)
+        if scheme == "tcp":  # a stream: read on until the three frames are in
+            while len(mavlink.MAVLink(None).parse_buffer(data) or []) < 3:
+                data += peer.recv(65536)
+        assert modes(mavlink.MAVLink(None).parse_buffer(data) or []) == [1, 2, 3]
+        sent = [f for kind, f in rec.events if kind == "out"]
+        assert b"".join(sent) == data and len(sent) == 3
+        assert link.stats.tx_msgs == 3 and link.stats.tx_bytes == len(data)
+        assert [m.get_seq() for m in msgs] == [0, 1, 2]
+        if scheme == "tcp":
+            peer.close()
+    finally:
+        raw.close()

@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import select
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,7 +111,11 @@ class _MavWriter:
         self.link = link
 
     def write(self, buf: bytes) -> None:
-        self.link._last_tx_ok = self.link.send_bytes(buf, self.link._to)
+        link = self.link
+        if link._batch is not None:  # inside send_many: written with the others
+            link._batch.append(buf)
+        else:
+            link._last_tx_ok = link.send_bytes(buf, link._to)
 
 
 class _Stream:
@@ -170,6 +174,7 @@ class Link:
         self._ever_connected = False
         self._last_tx_ok = False
         self._to: Any = None  # the one peer the frame being sent goes to (None: all)
+        self._batch: list[bytes] | None = None  # frames packed by send_many, not yet written
         self._announce = False
         self._rxview = memoryview(bytearray(RX_CHUNK))  # reused by every read: no per-poll alloc
         # time.monotonic() at which the kernel received the newest bytes read, for transports
@@ -185,6 +190,11 @@ class Link:
         """True when each read notes the kernel's receive time in rx_stamp_s, so a caller need
         not wake up on arrival to know when data came."""
         return False
+
+    def set_arrival_stamps(self, on: bool) -> None:
+        """Ask for the kernel's receive times on reads (on by default where arrival_stamps can
+        be True). A caller that wakes up on arrival anyway can turn them off: each stamped
+        read costs a little more than a plain one."""
 
     def fileno(self) -> int | None:
         """An fd that turns readable when poll() has work; None while nothing can arrive."""
@@ -249,21 +259,44 @@ class Link:
             self._to = None
         return self._last_tx_ok
 
+    def send_many(self, msgs: Sequence[MAVLinkMessage], to: Any = None) -> bool:
+        """send() each of msgs, in order, written in one go: one syscall (one TCP segment, one
+        UDP datagram) instead of one per message, which on loopback also spares the reader a
+        wake-up per frame. They go out all or none, as put() does for one frame; False when
+        dropped. Observers and counters still see each frame."""
+        if len(msgs) == 1:
+            return self.send(msgs[0], to)
+        frames: list[bytes] = []
+        self._batch = frames
+        try:
+            for msg in msgs:
+                if not fast_encode.send(self.mav, msg):
+                    self.mav.send(msg)
+        finally:
+            self._batch = None
+        return self._send_frames(frames, to) if frames else True
+
     def send_bytes(self, data: bytes, to: Any = None) -> bool:
+        return self._send_frames((data,), to)
+
+    def _send_frames(self, frames: Sequence[bytes], to: Any) -> bool:
+        """Write whole frames as one write; count them and tell the observers each."""
+        data = frames[0] if len(frames) == 1 else b"".join(frames)
         if self._closed:
             ok = False
         else:
             # One argument when it goes to all: subclasses written before `to` keep working.
             ok = self._write(data) if to is None else self._write(data, to)
         if ok:
-            self.stats.tx_msgs += 1
+            self.stats.tx_msgs += len(frames)
             self.stats.tx_bytes += len(data)
             if self._observers:
                 t = time.time()
-                for obs in self._observers:
-                    obs.frame_sent(self, data, t)
+                for frame in frames:
+                    for obs in self._observers:
+                        obs.frame_sent(self, frame, t)
         else:
-            self.stats.tx_dropped += 1
+            self.stats.tx_dropped += len(frames)
         return ok
 
     def close(self) -> None:
