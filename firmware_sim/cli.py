@@ -21,8 +21,8 @@ from firmware_sim.runner import ClockConfig, Runner
 from firmware_sim.telemetry import MODE_NAMES, Home
 from firmware_sim.transport import MavIO, open_serial, open_tcp_server, open_udp, parse_hostport
 from firmware_sim.vehicle import Vehicle, VehicleConfig
-from vfo_rt.core.plant import DiffDriveParams, DiffDrivePlant, IdealPlant
 from vfo_rt.core.sensor import OdometrySensor, SensorParams
+from vfo_rt.core.sim import DiffDriveParams, DiffDrivePlant, IdealPlant  # compiled where built
 from vfo_rt.io.links import Link
 
 DEFAULT_TCP = "127.0.0.1:5760"  # where ArduPilot SITL listens
