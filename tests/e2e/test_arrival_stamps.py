@@ -46,6 +46,36 @@ def test_a_tcp_read_carries_the_kernels_arrival_time() -> None:
         server.close()
 
 
+def test_stamps_can_be_turned_off_and_on_again() -> None:
+    """The vehicle-clock loop reads on arrival and turns them off: plain reads, no stamp."""
+    server = open_link("tcpin:127.0.0.1:0", source_system=1, source_component=1)
+    link = open_link(f"tcp:127.0.0.1:{server.local_address[1]}", source_system=1,
+                     source_component=191)
+    hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GROUND_ROVER,
+                                       mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+    try:
+        link.set_arrival_stamps(False)
+        end = time.monotonic() + 2.0
+        while not (link.connected and server.connected) and time.monotonic() < end:
+            server.poll(time.monotonic())
+            link.poll(time.monotonic())
+            time.sleep(0.002)
+        assert link.connected and not link.arrival_stamps
+        server.send(hb)
+        time.sleep(0.02)
+        assert len(link.poll(time.monotonic())) == 1 and link.rx_stamp_s is None
+        link.set_arrival_stamps(True)
+        assert link.arrival_stamps
+        sent = time.monotonic()
+        server.send(hb)
+        time.sleep(0.02)
+        assert len(link.poll(time.monotonic())) == 1
+        assert link.rx_stamp_s is not None and sent - 0.001 <= link.rx_stamp_s <= sent + 0.015
+    finally:
+        link.close()
+        server.close()
+
+
 class _CountingClock(WallClock):
     """The real clock, counting the waits that ended because a given fd became readable."""
 

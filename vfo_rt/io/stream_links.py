@@ -146,20 +146,16 @@ class TcpClientLink(_RetryingStreamLink):
         self._addr = addr
         self._sock: socket.socket | None = None  # connecting or connected
         self._connect_deadline: float | None = None
+        self._want_stamps = True
         self._start_connect()  # get the SYN out now; completion is seen by poll()
 
     def _start_connect(self) -> None:
         s = socket.socket(self._family, socket.SOCK_STREAM)
         s.setblocking(False)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small frames at high rate
-        self._stamps = False
-        if sys.platform.startswith("linux"):
-            try:
-                s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-                self._stamps = True
-            except OSError:
-                pass
         self._sock = s
+        self._stamps = False
+        self._stamp(self._want_stamps)
         self._connect_deadline = None
         err = s.connect_ex(self._addr)
         if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
@@ -201,6 +197,20 @@ class TcpClientLink(_RetryingStreamLink):
         self._st = _Stream(s.send, self.mav, self._addr, s)
         self._connected_now()
         return True
+
+    def _stamp(self, on: bool) -> None:
+        s = self._sock
+        if s is None or not sys.platform.startswith("linux"):
+            return
+        try:
+            s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, int(on))
+            self._stamps = on
+        except OSError:
+            self._stamps = False
+
+    def set_arrival_stamps(self, on: bool) -> None:
+        self._want_stamps = on
+        self._stamp(on)
 
     @property
     def arrival_stamps(self) -> bool:

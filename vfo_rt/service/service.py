@@ -96,6 +96,8 @@ class Service(Pilot):
     ) -> None:
         self.cfg = config
         self.vehicle = vehicle
+        # the vehicle-clock loop wakes on each sample and reads it at once: no stamps needed
+        vehicle.set_arrival_stamps(config.clock != "vehicle")
         self.gcs = list(gcs)
         self.wall = wall or WallClock()
         self.clock = clock or self.wall
