@@ -42,6 +42,7 @@ from tools.bench_loop_probes import (
     hot_path,
 )
 from tools.bench_loop_runs import (
+    LATE_S,
     RATES,
     READY,
     STALL_S,
@@ -60,7 +61,9 @@ __all__ = ["LoopRun", "bare_clock_run", "bench_loop", "bench_odom_age", "coincid
 
 
 def _seconds(cfg: BenchConfig) -> float:
-    return 1.0 if cfg.tiny else (3.0 if cfg.quick else 30.0)
+    """The 100 Hz runs with targets. 60 s: a p99.9 is then the 6th-latest of 6000 ticks, not the
+    3rd of 3000, so one hiccup of the VM counts for less in the ratio to the bare loop."""
+    return 1.0 if cfg.tiny else (3.0 if cfg.quick else 60.0)
 
 
 def _side_seconds(cfg: BenchConfig) -> float:
@@ -117,6 +120,10 @@ def bench_loop(cfg: BenchConfig) -> Result:
                     bare.err_p99_s, "ms", svc.err_p99_s, "service", scale=1e3),
                 Row("floor: bare clock loop 100 Hz period error p99.9 (beside the service)",
                     bare.err_p999_s, "ms", svc.err_p999_s, "service", scale=1e3),
+                *(Row(f"floor: 100 Hz ticks late > {lim * 1e3:g} ms, service (all runs)",
+                      sum(r.late_counts[i] for r in runs), "", sum(
+                          r.floor.late_counts[i] for r in runs),  # type: ignore[union-attr]
+                      "bare loop beside it") for i, lim in enumerate(LATE_S)),
                 Row("floor: service overruns during a stall the bare loop saw too",
                     sum(coinciding(r.late, r.floor.late, 0.01)  # type: ignore[union-attr]
                         for r in runs), "", svc.overruns, "all its overruns"),
@@ -277,6 +284,17 @@ def bench_odom_age(cfg: BenchConfig) -> Result:
     return res
 
 
+def _stdin_open() -> bool:
+    """Until the parent closes our stdin (EOF, or none to read from)."""
+    import select
+
+    try:
+        readable, _, _ = select.select([sys.stdin], [], [], 0.0)
+        return not readable or bool(sys.stdin.readline())
+    except (OSError, ValueError):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench_loop")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -284,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("rate_hz", type=float)
     f.add_argument("seconds", type=float)
     a = ap.parse_args(argv)
-    run = bare_clock_run(a.rate_hz, a.seconds, on_start=lambda: print(READY, flush=True))
+    run = bare_clock_run(a.rate_hz, a.seconds, on_start=lambda: print(READY, flush=True),
+                         linger=_stdin_open)
     print(json.dumps({k: v for k, v in asdict(run).items() if k != "floor"}))
     return 0
 

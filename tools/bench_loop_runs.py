@@ -51,6 +51,10 @@ class LoopRun:
     # (monotonic time, seconds late): the service's overruns; the bare loop's stalls
     late: list[tuple[float, float]] = field(default_factory=list)
     steal_s: float = math.nan  # CPU time the hypervisor took from this VM meanwhile, all CPUs
+    late_counts: list[int] = field(default_factory=list)  # ticks later than each of LATE_S
+
+
+LATE_S = (0.0005, 0.001)  # late-tick counts kept per run, beside the percentiles
 
 
 STALL_S = 0.002  # the bare loop woke this late or more: a stall of the machine, not of ours
@@ -182,8 +186,9 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             svc.stats.reset()
             n = round(seconds * rate_hz)
             bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
-                                f"{seconds:g}"], stdout=subprocess.PIPE,
-                               stderr=subprocess.DEVNULL, text=True) if floor else None
+                                f"{seconds:g}"], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                               text=True) if floor else None
             if bare is not None:
                 # Its start-up (the interpreter, numpy) takes a CPU for ~0.1 s: begin once it
                 # is looping, or the service's first ticks pay for it and the bare loop's not.
@@ -198,8 +203,9 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             run = LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
                           s["err_max_s"], s["tick_p50_s"], s["tick_p99_s"], int(s["overruns"]),
                           (c1 - c0) / (w1 - w0), bool(getattr(svc, "driving", False)),
-                          late=list(svc.loop.deadlines.recent_overruns), steal_s=st1 - st0)
-            if bare is not None:
+                          late=list(svc.loop.deadlines.recent_overruns), steal_s=st1 - st0,
+                          late_counts=svc.stats.late_counts(*LATE_S))
+            if bare is not None:  # it ticks on until told: its exit is not in our run
                 out, _ = bare.communicate(timeout=seconds + 30)
                 run.floor = LoopRun(**json.loads(out.strip().splitlines()[-1]))
             return run
@@ -264,9 +270,12 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
 
 
 def bare_clock_run(rate_hz: float, seconds: float,
-                   on_start: Callable[[], None] | None = None) -> LoopRun:
+                   on_start: Callable[[], None] | None = None,
+                   linger: Callable[[], bool] | None = None) -> LoopRun:
     """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O.
-    on_start: called once set up, just before the first tick (the floor process says so)."""
+    on_start: called once set up, just before the first tick (the floor process says so);
+    linger: after the timed ticks, go on ticking, untimed, while it returns True (so that the
+    process ends after the run it is compared with, not during its last ticks)."""
     from vfo_rt.io.clock import Deadlines, LoopStats
     wall = WallClock()
     T = 1.0 / rate_hz
@@ -287,8 +296,11 @@ def bare_clock_run(rate_hz: float, seconds: float,
         dl.after_tick(wall.now())
     w1, c1 = time.monotonic(), time.process_time()
     s = stats.summary()
+    while linger is not None and linger():
+        wall.sleep_until(dl.next())
+        dl.after_tick(wall.now())
     return LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
                    s["err_max_s"], 0.0, 0.0, int(s["overruns"]), (c1 - c0) / (w1 - w0),
-                   late=stalls)
+                   late=stalls, late_counts=stats.late_counts(*LATE_S))
 
 

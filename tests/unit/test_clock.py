@@ -89,6 +89,15 @@ def test_loop_stats_percentiles_on_known_data() -> None:
     assert s["rate_hz"] == pytest.approx(100.0)
 
 
+def test_loop_stats_counts_late_ticks_in_its_window() -> None:
+    st = LoopStats(0.01, capacity=4)
+    for err in (0.0002, 0.0006, 0.0012, -0.002, 0.0007):  # the first falls out of the ring
+        st.record(err, 0.0)
+    assert st.late_counts(0.0005, 0.001) == [3, 1]  # early ticks are not late
+    st.reset()
+    assert st.late_counts(0.0005) == [0]
+
+
 def test_loop_stats_ring_keeps_only_the_last_ticks() -> None:
     st = LoopStats(0.002, capacity=100)
     size = len(st._err)

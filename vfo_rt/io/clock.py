@@ -182,6 +182,11 @@ class LoopStats:
         part = np.partition(values, sorted({*ranks, n - 1}))  # a copy; the ring stays as is
         return [float(part[r]) for r in ranks] + [float(part[n - 1])]
 
+    def late_counts(self, *thresholds_s: float) -> list[int]:
+        """How many ticks in the window started later than each threshold."""
+        err = self._window(self._err)
+        return [int(np.count_nonzero(err > t)) for t in thresholds_s]
+
     def summary(self) -> dict[str, float | int]:
         """Seconds throughout. Keys: rate_hz, ticks, window, err_mean_s, err_p50_s, err_p99_s,
         err_p999_s, err_max_s, tick_p50_s, tick_p99_s, tick_p999_s, tick_max_s, overruns, skipped."""
