@@ -189,7 +189,9 @@ def bench_lockstep(cfg: BenchConfig) -> Result:
     from vfo_rt.io import affinity
     from vfo_rt.io.affinity import lockstep_cpu
 
-    runs = 1 if cfg.quick else 3
+    # Five interleaved pairs: a flight is 0.3 s of wall time, so one hiccup of the VM moves it
+    # by several per cent; the median of five is steadier than that of three.
+    runs = 1 if cfg.quick else 5
     n_x = 2000 if cfg.tiny else (5000 if cfg.quick else 20000)
     cpu = lockstep_cpu()
     one = ("-", "-") if cpu is None else (str(cpu), str(cpu))
