@@ -242,3 +242,16 @@ def test_samples_from_before_the_grant_do_not_count():
     ap.samples(fw, t, 2.5, 40, 10)
     assert fw.rates is not None and abs(fw.rates.boot_hz - 40) < 0.5
     assert fw.stream_texts[0] == "Pose 40 Hz via LPN+ATTITUDE (want 50)"  # the first announced
+
+
+def test_the_rate_measured_stands_through_a_reboot_until_a_new_window_is_full():
+    neg = st.StreamNegotiator(1, 1)
+    for k in range(100):  # 5 s at 20 Hz of firmware time, 40 Hz of wall time; nobody asks
+        neg.on_sample(k * 0.025, 1000 + k * 50)
+    for k in range(60):  # the firmware restarts: its clock starts again, now at 10 Hz
+        neg.on_sample(3.0 + k * 0.05, k * 100)
+        r = neg.rates
+        assert r is not None
+        if k < 40:  # under MEASURE_S of the new time base: the old figure stands
+            assert abs(r.boot_hz - 20) < 0.5 and abs(r.speedup - 2) < 0.05
+    assert abs(r.boot_hz - 10) < 0.5 and abs(r.speedup - 2) < 0.05

@@ -85,7 +85,7 @@ class StreamNegotiator:
         self._param_tries = 0
         self._param_next_s: float | None = None  # None: not asked for
         self._window: deque[tuple[float, int]] = deque()  # (wall s, firmware ms) of recent samples
-        self.rates: Rates | None = None
+        self._rates: Rates | None = None  # the last full window's (see rates)
         self.announced = False
         self._measuring = False  # the window holds only samples from after settling
         self.texts: list[str] = []  # for the operator (the service relays them)
@@ -99,7 +99,7 @@ class StreamNegotiator:
         self.reqs = {i: Request(i, us, us, next_s=now_s) for i, us in streams.items()}
         self._fifo.clear()
         self._window.clear()
-        self.rates, self.announced, self._measuring = None, False, False
+        self._rates, self.announced, self._measuring = None, False, False
         out = self.poll(now_s)
         if ask_loop_rate and self.loop_rate_hz is None and self._param_tries == 0:
             out += self._ask_loop_rate(now_s)
@@ -167,22 +167,41 @@ class StreamNegotiator:
             if r.state == NEED_LOOP:
                 self._fall_back(r, now_s)
 
+    @property
+    def rates(self) -> Rates | None:
+        """The sample rate over the last MEASURE_S of samples; after the window is cleared
+        (streams granted, a reboot) the last full window's until the new one is full. Worked
+        out when asked (a few times a second at most), not at every sample."""
+        self._measure()
+        return self._rates
+
+    def _measure(self) -> bool:
+        """Rates from the window into _rates when it holds enough; True if it did."""
+        w = self._window
+        n = len(w) - 1
+        if n < MEASURE_MIN_SAMPLES:
+            return False
+        dw, db = w[-1][0] - w[0][0], (w[-1][1] - w[0][1]) * 1e-3
+        if dw < MEASURE_S or db <= 0:
+            return False
+        self._rates = Rates(n / db, n / dw, db / dw)
+        return True
+
     def on_sample(self, wall_s: float, t_ms: int) -> None:
         w = self._window
         if not self._measuring and self.settled:  # the flag first: settled walks every stream
             self._measuring = True
+            self._measure()  # what the window held stands until the new one is full
             w.clear()  # samples from before the grant would lower the rate measured
         if w and t_ms <= w[-1][1]:
+            self._measure()
             w.clear()  # a new time base (reboot): measure afresh
         w.append((wall_s, t_ms))
         while len(w) > MEASURE_MIN_SAMPLES + 1 and w[-1][0] - w[1][0] >= MEASURE_S:
             w.popleft()  # keep just over MEASURE_S of samples
-        n, dw, db = len(w) - 1, w[-1][0] - w[0][0], (w[-1][1] - w[0][1]) * 1e-3
-        if n >= MEASURE_MIN_SAMPLES and dw >= MEASURE_S and db > 0:
-            self.rates = Rates(n / db, n / dw, db / dw)
-            if not self.announced and self.settled:
-                self.announced = True
-                self.texts += self.report()
+        if not self.announced and self.settled and self._measure():
+            self.announced = True
+            self.texts += self.report()
 
     # ---- output ----------------------------------------------------------------------
     def poll(self, now_s: float) -> list[Any]:
@@ -204,12 +223,13 @@ class StreamNegotiator:
     def report(self) -> list[str]:
         """What the operator needs: the rate in use and how to get more (short lines: each
         goes out in one STATUSTEXT behind a prefix)."""
-        if self.rates is None:
+        rates = self.rates
+        if rates is None:
             return []
         odo = self.reqs.get(mav.MAVLINK_MSG_ID_ODOMETRY)
         via = "ODOMETRY" if odo is not None and odo.state == OK else "LPN+ATTITUDE"
-        out = [f"Pose {self.rates.boot_hz:.0f} Hz via {via} (want {self.rate_hz:.0f})"]
-        if self.rates.boot_hz >= 0.9 * self.rate_hz:
+        out = [f"Pose {rates.boot_hz:.0f} Hz via {via} (want {self.rate_hz:.0f})"]
+        if rates.boot_hz >= 0.9 * self.rate_hz:
             return out
         pose = [r for r in self.reqs.values() if r.msg_id in POSE_IDS and r.want_us > 0]
         if any(r.too_fast or r.fallbacks for r in pose) and self.rate_hz > 0:
