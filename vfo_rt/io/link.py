@@ -73,7 +73,9 @@ class MAVLink(mavlink.MAVLink):
 
 class LinkObserver:
     """Told what a link puts on and takes off the wire, and when it closes. Called on the
-    thread that polls and sends (the control loop): keep it short and never raise."""
+    thread that polls and sends (the control loop): keep it short and never raise. The
+    per-frame hooks are called for observers whose class overrides them (a subclass that
+    wants only link events costs nothing per frame)."""
 
     def frame_received(self, link: Link, frame: bytes | bytearray, t_unix_s: float) -> None:
         """A valid frame poll() returns, as received (signature included)."""
@@ -169,6 +171,10 @@ class Link:
         self.signing: Any = None  # a MAVLinkSigning from vfo_rt.mavlink.signing.make_signing
         self.local_address: Any = None  # the bound address (tcpin, udpin, udpout)
         self._observers: list[LinkObserver] = []
+        # those that hear each frame (their class overrides the hook): a link whose observers
+        # only want link events skips the per-frame walk and its time.time()
+        self._rx_observers: list[LinkObserver] = []
+        self._tx_observers: list[LinkObserver] = []
         self._now = 0.0  # time of the last poll(); send() has no clock of its own
         self._closed = False
         self._ever_connected = False
@@ -211,9 +217,18 @@ class Link:
 
     def add_observer(self, observer: LinkObserver) -> None:
         self._observers.append(observer)
+        self._sort_observers()
 
     def remove_observer(self, observer: LinkObserver) -> None:
         self._observers.remove(observer)
+        self._sort_observers()
+
+    def _sort_observers(self) -> None:
+        def hears(obs: LinkObserver, hook: str) -> bool:
+            return getattr(type(obs), hook) is not getattr(LinkObserver, hook)
+
+        self._rx_observers = [o for o in self._observers if hears(o, "frame_received")]
+        self._tx_observers = [o for o in self._observers if hears(o, "frame_sent")]
 
     def set_signing(self, signing: Any) -> None:
         """Sign what this link sends and check what it receives with `signing` (a
@@ -234,11 +249,11 @@ class Link:
         out: list[MAVLinkMessage] = []
         if not self._closed and (readable or not self._idle(now_s)):
             self._poll(now_s, max_bytes, out)
-            if out and self._observers:
+            if out and self._rx_observers:
                 t = time.time()
                 for m in out:
                     buf = m.get_msgbuf()
-                    for obs in self._observers:
+                    for obs in self._rx_observers:
                         obs.frame_received(self, buf, t)
             if self._announce:
                 self._announce = False
@@ -290,10 +305,10 @@ class Link:
         if ok:
             self.stats.tx_msgs += len(frames)
             self.stats.tx_bytes += len(data)
-            if self._observers:
+            if self._tx_observers:
                 t = time.time()
                 for frame in frames:
-                    for obs in self._observers:
+                    for obs in self._tx_observers:
                         obs.frame_sent(self, frame, t)
         else:
             self.stats.tx_dropped += len(frames)
