@@ -91,11 +91,18 @@ class MavIO:
 
     def pending_output(self) -> bool:
         """Some link holds a frame's tail that poll() must push out."""
-        return any(link.pending_output() for link in self.links)
+        for link in self.links:  # a loop, not any(genexpr): this runs every lockstep step
+            if link.pending_output():
+                return True
+        return False
 
     def wait(self, timeout_s: float) -> None:
         """Block until input may be there or the timeout passes."""
-        fds = [fd for fd in (link.fileno() for link in self.links) if fd is not None]
+        fds = []
+        for link in self.links:
+            fd = link.fileno()
+            if fd is not None:
+                fds.append(fd)
         try:
             select.select(fds, [], [], max(0.0, timeout_s))
         except InterruptedError:

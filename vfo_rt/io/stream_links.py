@@ -326,7 +326,10 @@ class TcpServerLink(Link):
         return [st.peer for st in self._clients.values()]
 
     def pending_output(self) -> bool:
-        return any(st.pending for st in self._clients.values())
+        for st in self._clients.values():
+            if st.pending:
+                return True
+        return False
 
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         lfd = self._listener.fileno()
