@@ -79,3 +79,22 @@ def test_signing_callbacks_and_other_messages_are_left_to_pymavlink() -> None:
     assert not fast_encode.send(fast, _setpoint(rng))
     assert not fast_encode.send(fast, mav.MAVLink_heartbeat_message(10, 3, 0, 4, 0, 3))
     assert fast.file.frames == [] and fast.total_packets_sent == 0
+
+
+def test_arrays_of_the_wrong_length_go_as_pymavlink_takes_them() -> None:
+    """pymavlink packs an array's first n items: a longer list gives the same frame; a shorter
+    one is left to pymavlink (which raises), with nothing written or counted here."""
+    rng = random.Random(3)
+    ref, fast = _pair(rng)
+    m = _odometry(rng)
+    long_a, long_b = _odometry(random.Random(4)), _odometry(random.Random(4))
+    for msg in (long_a, long_b):
+        msg.pose_covariance = msg.pose_covariance + [1.0, 2.0]
+    ref.send(long_a)
+    assert fast_encode.send(fast, long_b)
+    assert _state(ref) == _state(fast)
+    m.q = m.q[:3]
+    assert not fast_encode.send(fast, m)
+    assert _state(ref) == _state(fast)
+    with pytest.raises(IndexError):
+        ref.send(m)

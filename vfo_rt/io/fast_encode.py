@@ -35,9 +35,9 @@ class _Packer:
         fmt = cls.unpacker.format
         if "s" in fmt:
             raise ValueError(f"{cls.__name__}: strings are not handled here")
-        args = []
-        for name, n in zip(cls.ordered_fieldnames, cls.array_lengths):
-            args += [f"m.{name}[{i}]" for i in range(n)] if n else [f"m.{name}"]
+        # an array field as its first n items: what pymavlink's pack takes, item by item
+        args = [f"*m.{name}[:{n}]" if n else f"m.{name}"
+                for name, n in zip(cls.ordered_fieldnames, cls.array_lengths)]
         # the expression is built from the class's own field names
         self.payload = eval(f"lambda m, pack=pack: pack({', '.join(args)})",  # noqa: S307
                             {"pack": cls.unpacker.pack})
@@ -53,7 +53,10 @@ def send(parser: Any, msg: Any) -> bool:
     if pk is None or _crc16 is None or parser.signing.sign_outgoing \
             or parser.send_callback is not None:
         return False
-    payload = pk.payload(msg)
+    try:
+        payload = pk.payload(msg)
+    except (struct.error, TypeError):  # e.g. an array too short: pymavlink says it its way
+        return False
     stripped = payload.rstrip(b"\x00") or payload[:1]  # MAVLink2 keeps at least one byte
     mlen, seq = len(stripped), parser.seq
     msg_id = pk.msg_id
