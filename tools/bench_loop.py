@@ -301,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     f = sub.add_parser("floor", help="run the bare clock loop; print its figures as JSON")
     f.add_argument("rate_hz", type=float)
     f.add_argument("seconds", type=float)
+    f.add_argument("--linger", action="store_true",
+                   help="after the timed ticks, tick on until stdin is closed (then print)")
     a = ap.parse_args(argv)
     run = bare_clock_run(a.rate_hz, a.seconds, on_start=lambda: print(READY, flush=True),
-                         linger=_stdin_open)
+                         linger=_stdin_open if a.linger else None)
     print(json.dumps({k: v for k, v in asdict(run).items() if k != "floor"}))
     return 0
 

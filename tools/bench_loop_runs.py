@@ -186,7 +186,7 @@ def _service_run(rate_hz: float, seconds: float, wall: Any = None, fifo: bool = 
             svc.stats.reset()
             n = round(seconds * rate_hz)
             bare = procs.start(["-m", "tools.bench_loop", "floor", f"{rate_hz:g}",
-                                f"{seconds:g}"], stdin=subprocess.PIPE,
+                                f"{seconds:g}", "--linger"], stdin=subprocess.PIPE,
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                text=True) if floor else None
             if bare is not None:
