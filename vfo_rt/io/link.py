@@ -267,9 +267,7 @@ class Link:
         self._last_tx_ok = False
         self._to = to
         try:
-            # packs, then calls _MavWriter.write -> send_bytes (the hot messages packed leaner)
-            if not fast_encode.send(self.mav, msg):
-                self.mav.send(msg)
+            self._pack(msg)
         finally:
             self._to = None
         return self._last_tx_ok
@@ -285,11 +283,16 @@ class Link:
         self._batch = frames
         try:
             for msg in msgs:
-                if not fast_encode.send(self.mav, msg):
-                    self.mav.send(msg)
+                self._pack(msg)
         finally:
             self._batch = None
         return self._send_frames(frames, to) if frames else True
+
+    def _pack(self, msg: MAVLinkMessage) -> None:
+        """Pack with link.mav (the hot messages leaner), which hands the frame to
+        _MavWriter.write: written at once, or kept for send_many's one write."""
+        if not fast_encode.send(self.mav, msg):
+            self.mav.send(msg)
 
     def send_bytes(self, data: bytes, to: Any = None) -> bool:
         return self._send_frames((data,), to)
