@@ -59,11 +59,13 @@ def schedule(j: Jobs) -> tuple[Task, ...]:
 class _Entry:
     task: Task
     fn: Callable[[float, float], None]
-    period_s: float = 0.0
+    period_s: float = 0.0  # 0: every tick
     next_s: float = 0.0
     runs: int = 0
     overruns: int = 0
     max_us: float = 0.0
+    on_loop: bool = False  # the task's clock is LOOP (read every tick: kept here, not looked up)
+    budget_us: int = 0
 
 
 @dataclass
@@ -72,34 +74,39 @@ class Scheduler:
 
     @classmethod
     def of(cls, table: tuple[Task, ...]) -> Scheduler:
-        return cls([_Entry(t, t.job, 1.0 / t.rate_hz if t.rate_hz > 0.0 else 0.0)
-                    for t in table])
+        return cls([_Entry(t, t.job, 1.0 / t.rate_hz if t.rate_hz > 0.0 else 0.0,
+                           on_loop=t.clock == LOOP, budget_us=t.budget_us) for t in table])
 
     def run(self, loop_s: float, wall_s: float, loop_jobs: bool = True) -> None:
         """Run every job that is due; fn(loop_s, wall_s). loop_jobs=False runs only the
         wall-clock jobs (the firmware's clock has not moved)."""
+        # Every tick walks the whole table, most entries not due: what a walk reads is kept
+        # on the entry itself (no Task lookups) and in locals.
+        perf = time.perf_counter
         for e in self.entries:
-            t = e.task
-            if t.clock == LOOP and not loop_jobs:
-                continue
-            now = loop_s if t.clock == LOOP else wall_s
-            if t.rate_hz > 0.0:
-                period = e.period_s
-                if now < e.next_s:
-                    if e.next_s - now <= period:
+            if e.on_loop:
+                if not loop_jobs:
+                    continue
+                now = loop_s
+            else:
+                now = wall_s
+            period = e.period_s
+            if period:
+                nxt = e.next_s
+                if now < nxt:
+                    if nxt - now <= period:
                         continue
-                    e.next_s = 0.0  # the clock went back (firmware reboot): start over
+                    nxt = 0.0  # the clock went back (firmware reboot): start over
                 # Stay on the grid, but never queue catch-up runs after a stall.
-                e.next_s = e.next_s + period if e.next_s else now + period
-                if e.next_s <= now:
-                    e.next_s = now + period
-            t0 = time.perf_counter()
+                nxt = nxt + period if nxt else now + period
+                e.next_s = nxt if nxt > now else now + period
+            t0 = perf()
             e.fn(loop_s, wall_s)
-            us = (time.perf_counter() - t0) * 1e6
+            us = (perf() - t0) * 1e6
             e.runs += 1
             if us > e.max_us:
                 e.max_us = us
-            if us > t.budget_us:
+            if us > e.budget_us:
                 e.overruns += 1
 
     def summary(self) -> list[dict]:
