@@ -199,7 +199,10 @@ class StreamNegotiator:
         w.append((wall_s, t_ms))
         while len(w) > MEASURE_MIN_SAMPLES + 1 and w[-1][0] - w[1][0] >= MEASURE_S:
             w.popleft()  # keep just over MEASURE_S of samples
-        if not self.announced and self.settled and self._measure():
+        # the window's span first: until it holds MEASURE_S there is nothing to announce, and
+        # a lockstep flight (0.1 ms of wall time a sample) may never get there
+        if (not self.announced and w[-1][0] - w[0][0] >= MEASURE_S and self.settled
+                and self._measure()):
             self.announced = True
             self.texts += self.report()
 
