@@ -334,11 +334,11 @@ class TcpServerLink(Link):
     def _poll(self, now_s: float, max_bytes: int, out: list[MAVLinkMessage]) -> None:
         lfd = self._listener.fileno()
         if self._ep is not None:
-            ready = [fd for fd, _ in self._ep.poll(0)]
+            ready = self._ep.poll(0)  # (fd, events) pairs, walked as they come
         else:
-            ready = [lfd, *self._clients]
+            ready = [(lfd, 0), *[(fd, 0) for fd in self._clients]]
         budget = max_bytes
-        for fd in ready:
+        for fd, _events in ready:
             if fd == lfd:
                 self._accept()
                 continue
