@@ -199,6 +199,8 @@ class Vehicle:
     def handle(self, msg) -> list:
         """React to one decoded message at the current sim time."""
         kind = msg.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":  # the one of every step, looked at first
+            return self._setpoint(msg) if self._for_me(msg) else []
         if kind.startswith("MISSION_"):
             return [o.msg for o in self.missions.handle(msg, self.now_ms / 1000.0)]
         match kind:
@@ -212,8 +214,6 @@ class Vehicle:
                 res = self._set_mode(msg.base_mode, msg.custom_mode)
                 # ArduPilot acks SET_MODE with COMMAND_ACK carrying the message id.
                 return [self._ack(msg, mav.MAVLINK_MSG_ID_SET_MODE, res)]
-            case "SET_POSITION_TARGET_LOCAL_NED" if self._for_me(msg):
-                return self._setpoint(msg)
             case "REQUEST_DATA_STREAM" if self._for_me(msg):
                 rate = msg.req_message_rate if msg.start_stop else 0
                 for msg_id in DATA_STREAMS.get(msg.req_stream_id, ()):
