@@ -133,3 +133,27 @@ def test_overruns_are_logged_with_when_and_how_late() -> None:
     for _ in range(100):  # bounded: only the newest are kept
         dl.after_tick(dl.next() + 0.015)
     assert len(dl.recent_overruns) == 64 and dl.overruns == 101
+
+
+def test_deadlines_resume_on_the_same_grid_without_counting_the_pause() -> None:
+    dl = Deadlines(0.01, 5.0)
+    dl.k = 3
+    dl.resume(5.1234)  # a pause the caller chose: not an overrun
+    assert dl.next() == pytest.approx(5.13) and dl.next() > 5.1234
+    assert dl.overruns == 0 and dl.skipped == 0
+    dl.resume(5.0)  # never backwards
+    assert dl.next() == pytest.approx(5.13)
+    dl.resume(dl.next())  # exactly on a grid point: the next one
+    assert dl.next() == pytest.approx(5.14)
+
+
+def test_loop_stats_reset_starts_the_deadlines_counts_again() -> None:
+    dl = Deadlines(0.01, 0.0)
+    stats = LoopStats(0.01, deadlines=dl)
+    dl.after_tick(0.05)  # far past its deadline
+    stats.record(0.04, 0.001)
+    assert stats.summary()["overruns"] == 1 and dl.recent_overruns
+    stats.reset()
+    s = stats.summary()
+    assert s["overruns"] == 0 and s["skipped"] == 0 and s["ticks"] == 0
+    assert not dl.recent_overruns

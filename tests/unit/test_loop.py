@@ -131,3 +131,59 @@ def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
     Loop(Host(), phase_lock=False).run(False, max_ticks=3)
     assert len(seen) == 3 and min(seen) > 0
     assert gc.get_freeze_count() == 0
+
+
+def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
+    """run() again (as a caller running in slices does) goes on where the last one stopped:
+    the grid the phase lock moved onto the firmware's samples, and what it and the spin
+    margin learnt, are kept; the pause between the runs is not an overrun."""
+    from types import SimpleNamespace
+
+    from vfo_rt.io.clock import SimClock
+    from vfo_rt.service.loop import Loop
+
+    T, t_start = 0.01, 100.0
+    starts: list[float] = []
+
+    def arrival(wall_s: float) -> float:  # the firmware's samples: 4 ms into each period
+        return t_start + math.floor((wall_s - t_start - 0.004) / T) * T + 0.004
+
+    class Host:
+        wall = SimClock(t_start)
+        rate_hz = 1.0 / T
+        counters = SimpleNamespace(ticks=0, exceptions=0)
+        fw = SimpleNamespace(odom_seq=0, odom=None)
+
+        def fds(self) -> list[int]:
+            return []
+
+        def stamped_fd(self) -> int | None:
+            return 7  # stamped by the kernel on arrival: the tick reads them
+
+        def read_links(self, wall_s, ready=None) -> bool:
+            return False
+
+        def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
+            self.counters.ticks += 1
+
+        def tick(self, loop_s, wall_s) -> None:
+            starts.append(wall_s)
+            self.fw.odom = SimpleNamespace(wall_s=arrival(wall_s))
+            self.fw.odom_seq += 1
+            self.step(loop_s, wall_s, read=True)
+
+    host = Host()
+    loop = Loop(host)
+    loop.run(False, max_ticks=200)
+    dl, lock, wake = loop.deadlines, loop.phase_lock, loop.wake
+    assert dl is not None and lock is not None and wake is not None
+    t0 = dl.t0_s
+    # the lock moved the grid to 1 ms (its lead) after the samples: 5 ms into each period
+    assert math.remainder(t0 - (t_start + 0.005), T) == pytest.approx(0.0, abs=1e-9)
+    host.wall.t += 0.5  # the caller did something else for half a second
+    loop.run(False, max_ticks=300)
+    assert loop.deadlines is dl and loop.phase_lock is lock and loop.wake is wake
+    assert dl.t0_s == t0 and dl.overruns == 0
+    first = starts[200]
+    assert starts[199] + 0.5 < first <= starts[199] + 0.5 + T  # no catch-up burst
+    assert math.remainder(first - t0, T) == pytest.approx(0.0, abs=1e-9)  # on the locked grid

@@ -109,6 +109,21 @@ class Deadlines:
     def next(self) -> float:
         return self.t0_s + self.k * self.period_s
 
+    def resume(self, now_s: float) -> None:
+        """Go on after a pause the caller chose (a loop run again): the next deadline is the
+        first grid point after now_s, on the same grid (its phase kept), nothing counted."""
+        T, t0 = self.period_s, self.t0_s
+        k = max(self.k, math.floor((now_s - t0) / T) + 1)
+        while t0 + k * T <= now_s:  # guard the float division at exact grid points
+            k += 1
+        self.k = k
+
+    def reset_counts(self) -> None:
+        """Overruns, skips and their log from now on only (a new window of figures)."""
+        self.overruns = 0
+        self.skipped = 0
+        self.recent_overruns.clear()
+
     def after_tick(self, now_s: float) -> int:
         """Advance past the tick just run; returns how many grid points were skipped."""
         k = self.k + 1
@@ -166,8 +181,11 @@ class LoopStats:
         self.count += 1
 
     def reset(self) -> None:
+        """An empty window; the deadlines' overrun counts start again with it."""
         self._i = 0
         self.count = 0
+        if self.deadlines is not None:
+            self.deadlines.reset_counts()
 
     def _window(self, buf: array) -> np.ndarray:
         n = min(self.count, self.capacity)

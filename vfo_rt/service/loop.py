@@ -168,12 +168,21 @@ class Loop:
         svc = self.host
         wall = svc.wall
         T = 1.0 / svc.rate_hz
-        dl = self.deadlines = Deadlines(T, wall.now())
+        dl = self.deadlines
+        if dl is not None and dl.period_s == T:
+            # A run after another goes on where it left: the same grid (the phase lock moved
+            # it to the firmware's samples), what the lock and the spin margin have learnt.
+            dl.resume(wall.now())
+            lock = self.phase_lock
+            wake = self.wake or WakeMargin()
+        else:
+            dl = self.deadlines = Deadlines(T, wall.now())
+            lock = self.phase_lock = PhaseLock(T) if self.use_phase_lock else None
+            wake = WakeMargin()
+        self.wake = wake
         self.stats.deadlines = dl
-        lock = self.phase_lock = PhaseLock(T) if self.use_phase_lock else None
         waitable = hasattr(wall, "wait_readable")
         check_in = PHASE_CHECK_TICKS
-        wake = self.wake = WakeMargin()
         while not self._stopped(stop, max_ticks):
             target = dl.next()
             until = target - wake.margin_s  # sleep until here, spin the rest
