@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from firmware_sim import telemetry as tm
 from firmware_sim.vehicle import Vehicle, VehicleConfig
 from vfo_rt.core.plant import IdealPlant
 from vfo_rt.io.clock import SimClock
@@ -580,6 +581,60 @@ def test_a_reboot_read_with_its_disarmed_heartbeat_is_told_as_a_reboot(loaded: R
     texts = r.texts(mark)
     assert "Disarmed: firmware restarted" in texts, texts
     assert not any("firmware disarmed" in t for t in texts), texts
+
+
+def _back_with_a_lone_disarmed_heartbeat(r: Rig) -> int:
+    """The link drops and comes back; the first read after it holds only the firmware's
+    disarmed HEARTBEAT (a stream phase that puts it ahead of the next sample). Returns the
+    mark in r.got from where the link came back."""
+    r.veh.drop()
+    r.tick(30)
+    assert r.svc.armed and r.svc.odom_lost
+    mark = len(r.got)
+    r.veh.come_back()
+    r.sim.armed = False
+    r.block_pose = True  # this read: the heartbeat alone
+    r.veh.inbox.append(stamped(FW, tm.heartbeat(r.sim.mode, False)))
+    r.tick()
+    r.block_pose = False
+    return mark
+
+
+def test_a_reboot_whose_heartbeat_comes_a_read_before_its_first_sample_is_told_as_one(
+        loaded: Rig):
+    r = driving(loaded, 400)
+    r.sim = new_vehicle((0.3, -3.0, 3.0))  # rebooted while the link was down: clock back to 0
+    mark = _back_with_a_lone_disarmed_heartbeat(r)
+    assert r.svc.armed  # not told yet: the first sample says whether it rebooted
+    r.tick(10)
+    assert not r.svc.armed
+    texts = r.texts(mark)
+    assert "Disarmed: firmware restarted" in texts, texts
+    assert not any("firmware disarmed" in t for t in texts), texts
+
+
+def test_a_disarm_seen_before_the_first_sample_after_a_drop_is_told_with_that_sample(
+        loaded: Rig):
+    r = driving(loaded, 400)
+    mark = _back_with_a_lone_disarmed_heartbeat(r)  # the same firmware, disarmed: no reboot
+    r.tick(10)
+    assert not r.svc.armed
+    texts = r.texts(mark)
+    assert "Disarmed: firmware disarmed" in texts, texts
+    assert not any("restarted" in t for t in texts), texts
+
+
+def test_a_disarm_held_for_a_first_sample_that_never_comes_is_told_after_a_second(
+        loaded: Rig):
+    r = driving(loaded, 400)
+    r.block_pose = True
+    mark = _back_with_a_lone_disarmed_heartbeat(r)
+    r.block_pose = True  # and no odometry after it either
+    r.tick(round(0.5 * 50))
+    assert r.svc.armed  # still waiting for the sample that would tell why
+    r.tick(round(0.7 * 50))
+    assert not r.svc.armed
+    assert "Disarmed: firmware disarmed" in r.texts(mark)
 
 
 # ---- missions and parameters while driving --------------------------------------------------

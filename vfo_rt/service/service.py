@@ -46,6 +46,9 @@ log = logging.getLogger("vfo_rt.service.service")
 
 SEV_INFO, SEV_WARN = mav.MAV_SEVERITY_INFO, mav.MAV_SEVERITY_WARNING
 STAMP_MAX_AGE_S = 1.0  # a kernel stamp older than this, or after the read, is not believed
+# Back after a drop, a disarmed heartbeat ahead of the first sample waits this long at most for
+# that sample: a rebooted firmware is disarmed too, and only its clock (gone back) says which
+DISARM_VERDICT_S = 1.0
 ROUTE_PARAMS = frozenset({"VFO_KP", "VFO_ETA", "WP_SPEED", "WP_RADIUS",  # change -> re-plan
                           "VFO_CORRIDOR", "VFO_AUTO_ETA"})
 CONTROLLER_PARAMS = frozenset({"VFO_K1", "VFO_PROFILE", "VFO_ACCEL_DEC", "VFO_YAW_TOL",
@@ -131,6 +134,8 @@ class Service(Pilot):
         self._planning_mode = config.planning
         self._veh_connected = False
         self._veh_ever_connected = False
+        self._seq_at_link_back: int | None = None  # fw.odom_seq when the link last came back
+        self._held_disarm_s: float | None = None  # a disarm not yet told (see DISARM_VERDICT_S)
         self._fw_state: tuple[bool, int | None] | None = None  # (armed, mode) last logged
         self.router.debug = self._debug
         self.drive.on_change = log_transition
@@ -226,6 +231,8 @@ class Service(Pilot):
         self._send_vehicle(self.fw.upkeep(wall_s))
         if self.fw.events:
             self._on_fw_events()
+        if self._held_disarm_s is not None:  # no read brings the verdict: time does
+            self._tell_held_disarm(wall_s)
         self._watch_firmware(wall_s)
         connected = self.vehicle.connected
         if self._veh_connected and not connected:
@@ -294,6 +301,7 @@ class Service(Pilot):
         # stays armed and resumes when odometry flows again.
         if self._veh_ever_connected:
             self._outbox += statustext(SEV_INFO, "Firmware link back")
+            self._seq_at_link_back = self.fw.odom_seq
         self._veh_ever_connected = self._veh_connected = True
         log.debug("firmware link up: requesting streams at %g Hz", self.rate_hz)
         self._send_vehicle(self.fw.stream_requests(self.rate_hz, self.wall.now()))
@@ -320,7 +328,11 @@ class Service(Pilot):
                 self._outbox += statustext(SEV_WARN, "Firmware restarted")
                 self._firmware_gone("firmware restarted")
             elif ev == fwe.EV_DISARMED:
-                self._drop_arm("firmware disarmed")
+                if self._no_sample_since_link_back():
+                    if self._held_disarm_s is None:  # told once the first sample says why
+                        self._held_disarm_s = self.wall.now()
+                else:
+                    self._drop_arm("firmware disarmed")
             elif ev == fwe.EV_ENGAGED:
                 self._event(Event.FW_ENGAGED)
             elif ev == fwe.EV_ENGAGE_FAILED:
@@ -333,6 +345,18 @@ class Service(Pilot):
                 self._send_vehicle(self.fw.slow_pose_streams())
             elif ev == fwe.EV_STREAMS:
                 self._streams_settled()
+
+    def _no_sample_since_link_back(self) -> bool:
+        return self._seq_at_link_back is not None and self.fw.odom_seq == self._seq_at_link_back
+
+    def _tell_held_disarm(self, wall_s: float) -> None:
+        """The disarm held back after a reconnect, once a sample came (a reboot's, with its
+        clock gone back, has disarmed already and told it so: nothing more) or time ran out."""
+        assert self._held_disarm_s is not None
+        if self._no_sample_since_link_back() and wall_s - self._held_disarm_s < DISARM_VERDICT_S:
+            return
+        self._held_disarm_s = None
+        self._drop_arm("firmware disarmed")
 
     def flush(self) -> None:
         if not self._outbox:
@@ -365,6 +389,8 @@ class Service(Pilot):
             self.forwarder.from_firmware(m, wall_s)  # queued; sent after the control job
         if fw.events:
             self._on_fw_events()
+        if self._held_disarm_s is not None:
+            self._tell_held_disarm(wall_s)
         if fw.statustexts:  # the autopilot's words at its severity ("Arm: ..." is CRITICAL)
             for sev, text in fw.statustexts:
                 self._outbox += statustext(sev, f"fw: {text}"[:50])
