@@ -600,34 +600,27 @@ def _back_with_a_lone_disarmed_heartbeat(r: Rig) -> int:
     return mark
 
 
-def test_a_reboot_whose_heartbeat_comes_a_read_before_its_first_sample_is_told_as_one(
-        loaded: Rig):
+@pytest.mark.parametrize("rebooted, told, not_told", [
+    (True, "Disarmed: firmware restarted", "firmware disarmed"),  # its clock went back to 0
+    (False, "Disarmed: firmware disarmed", "restarted"),  # the same firmware, disarmed
+])
+def test_a_disarm_seen_after_a_drop_before_the_first_sample_is_told_with_that_sample(
+        loaded: Rig, rebooted: bool, told: str, not_told: str):
     r = driving(loaded, 400)
-    r.sim = new_vehicle((0.3, -3.0, 3.0))  # rebooted while the link was down: clock back to 0
+    if rebooted:
+        r.sim = new_vehicle((0.3, -3.0, 3.0))  # rebooted while the link was down
     mark = _back_with_a_lone_disarmed_heartbeat(r)
     assert r.svc.armed  # not told yet: the first sample says whether it rebooted
     r.tick(10)
     assert not r.svc.armed
     texts = r.texts(mark)
-    assert "Disarmed: firmware restarted" in texts, texts
-    assert not any("firmware disarmed" in t for t in texts), texts
-
-
-def test_a_disarm_seen_before_the_first_sample_after_a_drop_is_told_with_that_sample(
-        loaded: Rig):
-    r = driving(loaded, 400)
-    mark = _back_with_a_lone_disarmed_heartbeat(r)  # the same firmware, disarmed: no reboot
-    r.tick(10)
-    assert not r.svc.armed
-    texts = r.texts(mark)
-    assert "Disarmed: firmware disarmed" in texts, texts
-    assert not any("restarted" in t for t in texts), texts
+    assert told in texts, texts
+    assert not any(not_told in t for t in texts), texts
 
 
 def test_a_disarm_held_for_a_first_sample_that_never_comes_is_told_after_a_second(
         loaded: Rig):
     r = driving(loaded, 400)
-    r.block_pose = True
     mark = _back_with_a_lone_disarmed_heartbeat(r)
     r.block_pose = True  # and no odometry after it either
     r.tick(round(0.5 * 50))
