@@ -1,5 +1,6 @@
 """The wall-clock tick's read: one select(0) over the links' fds, then a read only where
-something is readable (or due), with real sockets on 127.0.0.1."""
+something is readable (or due); after the loop's wait on the other links, the stamped link
+alone. Real sockets on 127.0.0.1."""
 
 from __future__ import annotations
 
@@ -67,3 +68,24 @@ def test_an_idle_tick_reads_no_link_and_a_tick_after_data_reads_it(rig) -> None:
     _tick(svc)
     assert reads == ["vehicle"]  # the firmware's frame is read at the next tick
     assert svc.vehicle.stats.rx_msgs == 1
+
+
+def test_a_tick_after_the_loops_wait_reads_the_stamped_link_alone(rig) -> None:
+    """waited=True (the wall-clock loop has read the other links as their data came): no
+    select(); the firmware's link is read, a datagram that came meanwhile waits for the next
+    read of its link."""
+    svc, fw, gcs, reads = rig
+    assert svc.stamped_fd() == svc.vehicle.fileno() is not None
+    _tick(svc)  # the links' first reads (a first poll always reads)
+    reads.clear()
+    gcs.send(gcs.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+    fw.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GROUND_ROVER,
+                                          mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3))
+    time.sleep(0.05)
+    svc.wall.advance(0.01)  # type: ignore[attr-defined]
+    svc.tick(svc.wall.now(), svc.wall.now(), waited=True)
+    assert reads == ["vehicle"] and svc.vehicle.stats.rx_msgs == 1
+    assert not svc.gcs[0].connected
+    reads.clear()
+    _tick(svc)  # a tick that looks: the datagram is there
+    assert reads == ["gcs"] and svc.gcs[0].connected

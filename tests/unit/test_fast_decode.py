@@ -103,7 +103,13 @@ def _view(m: mav.MAVLink_message) -> tuple:
     return (type(m).__name__, repr(m.to_dict()), bytes(m.get_msgbuf()),
             bytes(getattr(m, "_payload", None) or b""), getattr(m, "_crc", None), m.get_signed(),
             getattr(m, "_link_id", None), (h.msgId, h.incompat_flags, h.compat_flags, h.mlen,
-                                           h.seq, h.srcSystem, h.srcComponent))
+                                           h.seq, h.srcSystem, h.srcComponent),
+            _attrs(m), type(h), _attrs(h))
+
+
+def _attrs(obj: object) -> str:
+    """Every attribute in the order it was set (NaN-safe: compared as text), the types too."""
+    return repr([(k, type(v).__name__, v) for k, v in vars(obj).items() if k != "_header"])
 
 
 def _state(p: MAVLink) -> tuple:

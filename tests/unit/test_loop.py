@@ -123,7 +123,7 @@ def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
         def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
             self.counters.ticks += 1
 
-        def tick(self, loop_s, wall_s) -> None:
+        def tick(self, loop_s, wall_s, waited=False) -> None:
             seen.append(gc.get_freeze_count())
             self.step(loop_s, wall_s, read=True)
 
@@ -166,7 +166,7 @@ def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
         def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
             self.counters.ticks += 1
 
-        def tick(self, loop_s, wall_s) -> None:
+        def tick(self, loop_s, wall_s, waited=False) -> None:
             starts.append(wall_s)
             self.fw.odom = SimpleNamespace(wall_s=arrival(wall_s))
             self.fw.odom_seq += 1

@@ -55,8 +55,9 @@ class Host(Protocol):
     def stamped_fd(self) -> int | None: ...  # a link whose reads carry arrival times
     def read_links(self, wall_s: float, ready: Collection[int] | None = None) -> bool: ...
     def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True,
-             read: bool = False) -> None: ...
-    def tick(self, loop_s: float, wall_s: float) -> None: ...  # step(read=True)
+             read: bool = False, waited: bool = False) -> None: ...
+    # step(read=True); waited: the other links have been read as their data came
+    def tick(self, loop_s: float, wall_s: float, waited: bool = False) -> None: ...
 
 
 SPIN_MARGIN_S = 0.00015  # at most this last stretch before a deadline is spun, not slept
@@ -189,6 +190,7 @@ class Loop:
             # The firmware's samples wake the loop only where their arrival time is known no
             # other way; where the kernel stamps it, the tick reads them (one wake-up fewer).
             stamped = svc.stamped_fd()
+            waited = False  # the loop waited on the links but the stamped one
             while True:  # wait for the deadline, reading what arrives meanwhile
                 now = wall.now()
                 if now >= until:
@@ -197,6 +199,7 @@ class Loop:
                 if stamped is not None:
                     fds = [fd for fd in fds if fd != stamped]
                 if fds and waitable:
+                    waited = stamped is not None
                     ready = wall.wait_readable(fds, until)  # type: ignore[attr-defined]
                     if ready:
                         if svc.read_links(wall.now(), ready) and lock is not None:
@@ -209,7 +212,7 @@ class Loop:
             start = wall.now()
             seq = svc.fw.odom_seq
             try:
-                svc.tick(start, start)
+                svc.tick(start, start, waited)
             except Exception:
                 svc.counters.exceptions += 1
                 log.exception("tick failed")

@@ -405,21 +405,28 @@ class Service(Pilot):
 
     # ---- the loop ----------------------------------------------------------------------
     def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True,
-             read: bool = False) -> None:
+             read: bool = False, waited: bool = False) -> None:
         """One control period: the due jobs (loop_jobs=False: only the wall-clock ones, the
         firmware's clock has not moved), then what they queued. read=True reads the links
-        first (the wall-clock loop; the vehicle-clock loop has just read them)."""
+        first (the wall-clock loop; the vehicle-clock loop has just read them); waited: see
+        tick()."""
         if loop_jobs:
             self.counters.ticks += 1
         if read:
-            self.read_links(wall_s, self._readable_now())
+            stamped = self.stamped_fd() if waited else None
+            # a caller that waited on the other links leaves only the stamped one to read
+            self.read_links(wall_s, (stamped,) if stamped is not None else self._readable_now())
         self.sched.run(loop_s, wall_s, loop_jobs)
         self.flush()
         self.forwarder.flush(self.router)
 
-    def tick(self, loop_s: float, wall_s: float) -> None:
-        """One control period: links, protocols, controller, setpoint, due telemetry."""
-        self.step(loop_s, wall_s, read=True)
+    def tick(self, loop_s: float, wall_s: float, waited: bool = False) -> None:
+        """One control period: links, protocols, controller, setpoint, due telemetry.
+        waited=True: the caller (the wall-clock loop) has read every link but the stamped one
+        (stamped_fd) as its data came, up to a moment ago, so the tick reads that one alone
+        (no select() to find out; what came for the others meanwhile is read after the
+        tick)."""
+        self.step(loop_s, wall_s, read=True, waited=waited)
 
     def run(self, stop: Any = None, max_ticks: int | None = None) -> None:
         """Run until stop.is_set() (or max_ticks). Never raises for link trouble."""
