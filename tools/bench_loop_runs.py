@@ -272,10 +272,19 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
 def bare_clock_run(rate_hz: float, seconds: float,
                    on_start: Callable[[], None] | None = None,
                    linger: Callable[[], bool] | None = None) -> LoopRun:
-    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O.
+    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O, on
+    the same short scheduler slice as the service's loop (sched_slice).
     on_start: called once set up, just before the first tick (the floor process says so);
     linger: after the timed ticks, go on ticking, untimed, while it returns True (so that the
     process ends after the run it is compared with, not during its last ticks)."""
+    from vfo_rt.io import sched_slice
+
+    with sched_slice.short_slice():
+        return _bare_clock_run(rate_hz, seconds, on_start, linger)
+
+
+def _bare_clock_run(rate_hz: float, seconds: float, on_start: Callable[[], None] | None,
+                    linger: Callable[[], bool] | None) -> LoopRun:
     from vfo_rt.io.clock import Deadlines, LoopStats
     wall = WallClock()
     T = 1.0 / rate_hz

@@ -63,6 +63,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-phase-lock", action="store_true",
                    help="wall clock: keep the tick grid where it started instead of placing "
                         "ticks just after odometry arrivals")
+    p.add_argument("--no-short-slice", action="store_true",
+                   help="wall clock: leave the loop's thread on the kernel's default "
+                        "scheduler slice (by default it asks for the shortest, 0.1 ms, so "
+                        "its wake-ups preempt other tasks; Linux 6.12+, no privilege needed)")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -96,7 +100,8 @@ def build_service(args: argparse.Namespace) -> Service:
     sysid = args.sysid or _stored_sysid(state_dir) or 1
     cfg = ServiceConfig(sysid=sysid, rate_hz=args.rate_hz, clock=args.clock, state_dir=state_dir,
                         gcs_allow=allow, control_log=args.control_log,
-                        phase_lock=not args.no_phase_lock)
+                        phase_lock=not args.no_phase_lock,
+                        short_slice=not getattr(args, "no_short_slice", False))
     gcs_urls = args.gcs or ["udpout:127.0.0.1:14550"]
     signings: list[Any] = []  # one per ground-station link when signing, else none
     if getattr(args, "signing_key", None):

@@ -6,7 +6,9 @@ select() on the links and handles what arrives at once, except the firmware's wh
 kernel stamps its reads (the tick reads it, with the time it came). With phase lock on, the
 grid is placed `lead_s` after odometry arrivals, so each tick acts on a sample that is a
 fraction of a millisecond old instead of up to a whole period. The last stretch before a
-deadline is spun, as long as this machine's wake-up latency needs (WakeMargin).
+deadline is spun, as long as this machine's wake-up latency needs (WakeMargin). The loop's
+thread runs with the scheduler's shortest slice (sched_slice), so that its wake-up preempts
+another task holding the CPU instead of waiting for that task's slice to end.
 
 Vehicle clock: one tick per new odometry sample at the firmware's time stamp (real time,
 sped up or lockstep); ground-station jobs keep running on the wall clock when odometry stops.
@@ -19,8 +21,10 @@ import math
 import time
 from collections import deque
 from collections.abc import Collection
+from contextlib import nullcontext
 from typing import Any, Protocol
 
+from vfo_rt.io import sched_slice
 from vfo_rt.io.clock import Clock, Deadlines, LoopStats
 from vfo_rt.io.gc_freeze import start_up_objects_frozen
 
@@ -143,9 +147,10 @@ class Loop:
     A tick is host.step(): on the wall clock through host.tick() (which reads what is left
     first), on the vehicle clock after the read that brought a new sample."""
 
-    def __init__(self, host: Host, phase_lock: bool = True) -> None:
+    def __init__(self, host: Host, phase_lock: bool = True, short_slice: bool = True) -> None:
         self.host = host
         self.use_phase_lock = phase_lock
+        self.use_short_slice = short_slice  # wall clock: see vfo_rt.io.sched_slice
         self.stats = LoopStats(1.0 / host.rate_hz)
         self.deadlines: Deadlines | None = None  # the wall-clock grid, once running
         self.phase_lock: PhaseLock | None = None
@@ -159,7 +164,9 @@ class Loop:
             if vehicle_clock:
                 self.run_vehicle_clock(stop, max_ticks)
             else:
-                self.run_wall(stop, max_ticks)
+                # woken on time even when another task holds the CPU (sched_slice)
+                with sched_slice.short_slice() if self.use_short_slice else nullcontext():
+                    self.run_wall(stop, max_ticks)
 
     def _stopped(self, stop: Any, max_ticks: int | None) -> bool:
         return (stop is not None and stop.is_set()) or (

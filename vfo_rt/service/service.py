@@ -69,6 +69,7 @@ class ServiceConfig:
     gcs_allow: frozenset[int] | None = None  # ground-station system ids allowed to write
     control_log: Path | None = None  # per-tick controller internals, JSON lines
     phase_lock: bool = True  # wall clock: place ticks just after odometry arrivals
+    short_slice: bool = True  # wall clock: the loop's thread on a short slice (sched_slice)
     # Under way an upload is planned beside the loop: "thread" (a worker thread), or "inline"
     # (at once, but answered from the next poll as the thread's would be: sans-IO tests).
     planning: str = "thread"
@@ -139,7 +140,7 @@ class Service(Pilot):
         self._fw_state: tuple[bool, int | None] | None = None  # (armed, mode) last logged
         self.router.debug = self._debug
         self.drive.on_change = log_transition
-        self.loop = Loop(self, config.phase_lock)
+        self.loop = Loop(self, config.phase_lock, config.short_slice)
         self.stats = self.loop.stats  # the loop's timing figures
         self.streams = Streams(self, self.gcs, self.wall, self.stats)
         self.odom_age: deque[float] = deque(maxlen=65536)  # sample arrival -> setpoint, s
