@@ -269,47 +269,73 @@ def _naive_run(rate_hz: float, seconds: float) -> LoopRun:
             sink.close()
 
 
+class _IdleHost:
+    """The Host a Loop drives for the floor: nothing to do, one UDP socket that never
+    receives (so the loop waits in select() as the service's does)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        from types import SimpleNamespace
+
+        self.wall = WallClock()
+        self.rate_hz = rate_hz
+        self.counters = SimpleNamespace(ticks=0, exceptions=0)
+        self.fw = SimpleNamespace(odom_seq=0, odom=None)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.loop: Any = None  # the Loop driving it: its grid tells how late each tick began
+        self.stalls: list[tuple[float, float]] = []
+
+    def fds(self) -> list[int]:
+        return [self.sock.fileno()]
+
+    def stamped_fd(self) -> int | None:
+        return None
+
+    def read_links(self, wall_s: float, ready: Any = None) -> bool:
+        return False
+
+    def step(self, loop_s: float, wall_s: float, loop_jobs: bool = True, read: bool = False,
+             waited: bool = False) -> None:
+        self.counters.ticks += 1
+
+    def tick(self, loop_s: float, wall_s: float, waited: bool = False) -> None:
+        late = wall_s - self.loop.deadlines.next()  # the grid moves on after the tick
+        if late >= STALL_S:
+            self.stalls.append((wall_s, late))
+        self.step(loop_s, wall_s)
+
+
 def bare_clock_run(rate_hz: float, seconds: float,
                    on_start: Callable[[], None] | None = None,
                    linger: Callable[[], bool] | None = None) -> LoopRun:
-    """The platform's floor: WallClock.sleep_until on the Deadlines grid, no work, no I/O, on
-    the same short scheduler slice as the service's loop (sched_slice).
+    """The platform's floor: the service's own wall-clock loop (Loop.run_wall: the deadline
+    grid, the learnt spin margin, select() on an idle socket, the short scheduler slice) with
+    nothing to do, so that the ratio to it is what the service's work adds to the tail.
     on_start: called once set up, just before the first tick (the floor process says so);
     linger: after the timed ticks, go on ticking, untimed, while it returns True (so that the
     process ends after the run it is compared with, not during its last ticks)."""
-    from vfo_rt.io import sched_slice
+    from vfo_rt.io.clock import LoopStats
+    from vfo_rt.service.loop import Loop
 
-    with sched_slice.short_slice():
-        return _bare_clock_run(rate_hz, seconds, on_start, linger)
-
-
-def _bare_clock_run(rate_hz: float, seconds: float, on_start: Callable[[], None] | None,
-                    linger: Callable[[], bool] | None) -> LoopRun:
-    from vfo_rt.io.clock import Deadlines, LoopStats
-    wall = WallClock()
-    T = 1.0 / rate_hz
+    host = _IdleHost(rate_hz)
+    loop = host.loop = Loop(host, phase_lock=False)
     n = round(seconds * rate_hz)
-    stats = LoopStats(T, capacity=n)
-    stalls: list[tuple[float, float]] = []
+    loop.stats = LoopStats(1.0 / rate_hz, capacity=n)
+    loop.run(False, max_ticks=1)  # sets up the grid (and collects once) before the timing
+    loop.stats.reset()
+    host.counters.ticks = 0
     if on_start is not None:
         on_start()
-    w0, c0 = time.monotonic(), time.process_time()
-    dl = stats.deadlines = Deadlines(T, wall.now())
-    for _ in range(n):
-        target = dl.next()
-        wall.sleep_until(target)
-        start = wall.now()
-        stats.record(start - target, 0.0)
-        if start - target >= STALL_S:
-            stalls.append((start, start - target))
-        dl.after_tick(wall.now())
-    w1, c1 = time.monotonic(), time.process_time()
-    s = stats.summary()
-    while linger is not None and linger():
-        wall.sleep_until(dl.next())
-        dl.after_tick(wall.now())
+    try:
+        w0, c0 = time.monotonic(), time.process_time()
+        loop.run(False, max_ticks=n)
+        w1, c1 = time.monotonic(), time.process_time()
+        s = loop.stats.summary()
+        late_counts = loop.stats.late_counts(*LATE_S)
+        while linger is not None and linger():
+            loop.run(False, max_ticks=host.counters.ticks + 1)
+    finally:
+        host.sock.close()
     return LoopRun(rate_hz, w1 - w0, n, s["err_p50_s"], s["err_p99_s"], s["err_p999_s"],
                    s["err_max_s"], 0.0, 0.0, int(s["overruns"]), (c1 - c0) / (w1 - w0),
-                   late=stalls, late_counts=stats.late_counts(*LATE_S))
-
-
+                   late=host.stalls, late_counts=late_counts)
