@@ -130,7 +130,7 @@ def bench_loop(cfg: BenchConfig) -> Result:
             ]
             res.notes.append(
                 f"{hz} beside the bare clock loop (tools.bench_loop.bare_clock_run: "
-                "WallClock.sleep_until alone, no work, another process), per run: service "
+                "the service's wall-clock loop with nothing to do, another process), per run: service "
                 "p99.9 / bare p99.9 ms: " + "; ".join(
                     f"{r.err_p999_s * 1e3:.3f} / {r.floor.err_p999_s * 1e3:.3f}"  # type: ignore[union-attr]
                     for r in runs) + "; bare loop stalls >= "
