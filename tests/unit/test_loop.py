@@ -98,37 +98,14 @@ def test_wake_margin_stays_within_its_bounds_and_recovers():
 
 def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
     import gc
-    from types import SimpleNamespace
 
-    from vfo_rt.io.clock import SimClock
+    from tests.unit.loop_host import FakeHost
     from vfo_rt.service.loop import Loop
 
     seen: list[int] = []
-
-    class Host:
-        wall = SimClock()
-        rate_hz = 100.0
-        counters = SimpleNamespace(ticks=0, exceptions=0)
-        fw = SimpleNamespace(odom_seq=0, odom=None)
-
-        def fds(self) -> list[int]:
-            return []
-
-        def stamped_fd(self) -> int | None:
-            return None
-
-        def read_links(self, wall_s, ready=None) -> bool:
-            return False
-
-        def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
-            self.counters.ticks += 1
-
-        def tick(self, loop_s, wall_s, waited=False) -> None:
-            seen.append(gc.get_freeze_count())
-            self.step(loop_s, wall_s, read=True)
-
     assert gc.get_freeze_count() == 0
-    Loop(Host(), phase_lock=False).run(False, max_ticks=3)
+    Loop(FakeHost(lambda h, t: seen.append(gc.get_freeze_count())), phase_lock=False).run(
+        False, max_ticks=3)
     assert len(seen) == 3 and min(seen) > 0
     assert gc.get_freeze_count() == 0
 
@@ -139,7 +116,7 @@ def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
     margin learnt, are kept; the pause between the runs is not an overrun."""
     from types import SimpleNamespace
 
-    from vfo_rt.io.clock import SimClock
+    from tests.unit.loop_host import FakeHost
     from vfo_rt.service.loop import Loop
 
     T, t_start = 0.01, 100.0
@@ -148,31 +125,12 @@ def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
     def arrival(wall_s: float) -> float:  # the firmware's samples: 4 ms into each period
         return t_start + math.floor((wall_s - t_start - 0.004) / T) * T + 0.004
 
-    class Host:
-        wall = SimClock(t_start)
-        rate_hz = 1.0 / T
-        counters = SimpleNamespace(ticks=0, exceptions=0)
-        fw = SimpleNamespace(odom_seq=0, odom=None)
+    def on_tick(host: FakeHost, wall_s: float) -> None:
+        starts.append(wall_s)
+        host.fw.odom = SimpleNamespace(wall_s=arrival(wall_s))
+        host.fw.odom_seq += 1
 
-        def fds(self) -> list[int]:
-            return []
-
-        def stamped_fd(self) -> int | None:
-            return 7  # stamped by the kernel on arrival: the tick reads them
-
-        def read_links(self, wall_s, ready=None) -> bool:
-            return False
-
-        def step(self, loop_s, wall_s, loop_jobs=True, read=False) -> None:
-            self.counters.ticks += 1
-
-        def tick(self, loop_s, wall_s, waited=False) -> None:
-            starts.append(wall_s)
-            self.fw.odom = SimpleNamespace(wall_s=arrival(wall_s))
-            self.fw.odom_seq += 1
-            self.step(loop_s, wall_s, read=True)
-
-    host = Host()
+    host = FakeHost(on_tick, t0_s=t_start, rate_hz=1.0 / T, stamped=7)
     loop = Loop(host)
     loop.run(False, max_ticks=200)
     dl, lock, wake = loop.deadlines, loop.phase_lock, loop.wake

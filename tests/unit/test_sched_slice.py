@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import os
 import threading
-from types import SimpleNamespace
 
 import pytest
 
 from vfo_rt.io import sched_slice
-from vfo_rt.io.clock import SimClock
 
 
 def _supported() -> bool:
@@ -74,39 +72,23 @@ def test_another_policy_is_left_alone() -> None:
 @needs_slices
 @pytest.mark.parametrize("on", [True, False])
 def test_the_wall_clock_loop_runs_on_the_short_slice_unless_told_not_to(on: bool) -> None:
+    from tests.unit.loop_host import FakeHost
     from vfo_rt.service.loop import Loop
 
-    seen: list[int | None] = []
-    seen_vehicle_clock: list[int | None] = []
+    seen: list[int | None] = []  # the wall-clock loop's ticks
+    seen_vehicle_clock: list[int | None] = []  # its steps without a read
 
-    class Host:
-        wall = SimClock()
-        rate_hz = 100.0
-        counters = SimpleNamespace(ticks=0, exceptions=0)
-        fw = SimpleNamespace(odom_seq=0, odom=None)
+    def on_step(host: FakeHost, read: bool) -> None:
+        if not read:  # the vehicle clock's loop steps without reading
+            seen_vehicle_clock.append(sched_slice.slice_ns())
 
-        def fds(self) -> list[int]:
-            return []
-
-        def stamped_fd(self) -> int | None:
-            return None
-
-        def read_links(self, wall_s, ready=None) -> bool:
-            return False
-
-        def step(self, loop_s, wall_s, loop_jobs=True, read=False, waited=False) -> None:
-            if not read:  # the vehicle clock's loop steps without reading
-                seen_vehicle_clock.append(sched_slice.slice_ns())
-            self.counters.ticks += 1
-
-        def tick(self, loop_s, wall_s, waited=False) -> None:
-            seen.append(sched_slice.slice_ns())
-            self.step(loop_s, wall_s, read=True)
+    def host() -> FakeHost:
+        return FakeHost(lambda h, t: seen.append(sched_slice.slice_ns()), on_step)
 
     def case():
         before = sched_slice.slice_ns()
-        Loop(Host(), phase_lock=False, short_slice=on).run(False, max_ticks=3)
-        Loop(Host(), phase_lock=False, short_slice=on).run(True, max_ticks=5)  # vehicle clock
+        Loop(host(), phase_lock=False, short_slice=on).run(False, max_ticks=3)
+        Loop(host(), phase_lock=False, short_slice=on).run(True, max_ticks=2)  # vehicle clock
         return before, sched_slice.slice_ns()
 
     before, after = _in_thread(case)

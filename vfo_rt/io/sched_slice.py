@@ -14,6 +14,7 @@ thread runs under another policy (SCHED_FIFO from `vfo-rt run --realtime`), noth
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import struct
 import sys
@@ -29,6 +30,7 @@ _ATTR = struct.Struct("<IIQiIQQQII")
 _FAIR = (0, 3)  # SCHED_OTHER, SCHED_BATCH: the policies a slice applies to
 
 
+@functools.cache
 def _calls() -> tuple[ctypes.CDLL, int, int] | None:
     machine = os.uname().machine if hasattr(os, "uname") else ""
     if not sys.platform.startswith("linux") or machine not in _SYS_SETATTR:
