@@ -165,6 +165,48 @@ def test_without_firmware_parameters_the_vfo_list_alone():
     assert out.to_firmware == [] and out.to_stations[0].msg.get_type() == "STATUSTEXT"
 
 
+def test_a_silent_firmware_is_asked_again_until_taken_as_absent():
+    """A request lost on a radio link is not taken for "no parameters": it is repeated every
+    ASK_EVERY_S, and nothing more once the firmware is taken to have none."""
+    merge = pm.ParamMerge(ParamServer(ParamStore(), 1, 1))
+    assert [m.get_type() for m in merge.start(0.0)] == ["PARAM_REQUEST_LIST"]
+    asks = []
+    t = 0.0
+    while t < pm.ABSENT_AFTER_S + 2.0:
+        t = round(t + 0.05, 2)
+        asks += [(t, m.get_type()) for m in merge.poll(t).to_firmware]
+    n = round(pm.ABSENT_AFTER_S / pm.ASK_EVERY_S) - 1  # repeats before the deadline
+    assert [a for _, a in asks] == ["PARAM_REQUEST_LIST"] * n
+    assert [a for a, _ in asks] == [round(pm.ASK_EVERY_S * (k + 1), 2) for k in range(n)]
+    assert merge.state == pm.READY
+
+
+def test_a_firmware_that_answers_late_is_fetched_and_listed_again():
+    """Taken as absent, then its PARAM_VALUE arrives (it was booting, or a radio dropped the
+    asks): its list is fetched and the station that had the VFO-only list gets the merged one."""
+    merge = pm.ParamMerge(ParamServer(ParamStore(), 1, 1))
+    fw = FakeFirmware(FW_PARAMS)
+    merge.start(0.0)
+    t = pm.ABSENT_AFTER_S
+    merge.poll(t)
+    assert len(station_list(merge, t)) == len(merge.vfo.store)
+    assert merge.handle_firmware(fw.value("GUID_TIMEOUT"), t + 1) == []  # no broadcast spray
+    assert merge.state == pm.FETCH
+    out = merge.poll(t + 1)
+    assert [m.get_type() for m in out.to_firmware] == ["PARAM_REQUEST_LIST"]
+    assert out.to_stations == []
+    for m in fw.answer(out.to_firmware):
+        merge.handle_firmware(m, t + 1)
+    assert merge.state == pm.READY and merge.count == len(merge.vfo.store) + 4
+    sent = []
+    while more := merge.poll(t + 1).to_stations:
+        sent += more
+    got = [o.msg for o in sent]
+    assert {o.dest for o in sent} == {(255, 190)}
+    assert sorted(m.param_index for m in got) == list(range(merge.count))
+    assert {m.param_count for m in got} == {merge.count}
+
+
 def test_unsolicited_firmware_change_reaches_every_station():
     merge, fw, t = rig()
     fw.params["SCHED_LOOP_RATE"] = 100.0

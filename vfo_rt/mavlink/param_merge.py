@@ -14,7 +14,10 @@ they talk to, the service. This merges:
 - **the firmware's list is fetched once** (PARAM_REQUEST_LIST, then the missing indices by
   PARAM_REQUEST_READ, bounded) and cached; a station's list request waits until the fetch ends
   (seconds) so its count never changes mid-list. Without an answering firmware (vfo-sim has no
-  parameters) the list is the VFO one alone after `ABSENT_AFTER_S`.
+  parameters) the list is the VFO one alone after `ABSENT_AFTER_S`, the request repeated every
+  `ASK_EVERY_S` until then (one lost on a radio link is not taken for "no parameters").
+- a firmware that answers only after that (it was still booting) is fetched then, and every
+  station that had the VFO-only list is sent the merged one.
 - a firmware PARAM_VALUE (answer to a forwarded set/read, or its own change) updates the cache
   and goes to the station that asked, or to all when nobody did, re-indexed.
 """
@@ -31,7 +34,10 @@ from vfo_rt.mavlink.param_server import ParamServer
 from vfo_rt.mavlink.types import Outgoing, Peer, field_str, is_for_us, source_of
 
 FETCH, READY = "fetch", "ready"
-ABSENT_AFTER_S = 3.0  # no firmware PARAM_VALUE at all this long after asking: no firmware params
+# ArduPilot SITL answers PARAM_REQUEST_LIST 1-7 ms after its first heartbeat; 1.5 s is 200x
+# that and keeps a ground station that asks at link-up well inside its own retry timeouts.
+ABSENT_AFTER_S = 1.5  # no firmware PARAM_VALUE at all this long after asking: no firmware params
+ASK_EVERY_S = 0.5  # while nothing is heard, the list request is repeated this often
 STALL_S = 1.0  # no progress this long while fetching: ask the missing indices
 MISSING_PER_POLL = 20  # PARAM_REQUEST_READs per poll() while filling holes
 FILL_ROUNDS = 3  # passes over the missing indices before the list is taken as it is
@@ -70,10 +76,12 @@ class ParamMerge:
         self._order: list[str] = []  # merged firmware part, in firmware index order
         self._index: dict[str, int] = {}  # firmware name -> merged index
         self._asked_s: float | None = None
+        self._last_ask_s = 0.0
         self._progress_s = 0.0
         self._fill_rounds = 0
         self._lists: deque[tuple[int, Peer]] = deque()  # (merged index, peer) to send
         self._waiting_lists: list[Peer] = []  # asked before the fetch ended
+        self._listed: list[Peer] = []  # stations that were sent a list (to re-list if it grows)
         self._reads: dict[str, list[tuple[Peer, float]]] = {}  # forwarded reads by name
         self._relist = False  # the firmware's count changed: list it again at poll()
 
@@ -106,6 +114,7 @@ class ParamMerge:
     def start(self, now_s: float) -> list[Any]:
         """Fetch the firmware's list (at link-up, and after it rebooted)."""
         self.state, self._asked_s, self._progress_s, self._fill_rounds = FETCH, now_s, now_s, 0
+        self._last_ask_s = now_s
         return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
 
     def handle_firmware(self, msg: Any, now_s: float) -> list[Outgoing]:
@@ -116,7 +125,9 @@ class ParamMerge:
         count, index = int(msg.param_count), int(msg.param_index)
         known = name in self.fw
         if count != self.fw_count:
-            if self.fw_count is not None:
+            if self.fw_count is None and self.state == READY:
+                self._late_firmware()
+            elif self.fw_count is not None:
                 # its list changed size (ArduPilot adds parameters as its subsystems start,
                 # 1224 -> 1240 on SITL): indices may have moved, so it is listed again
                 self._fw_names = {}
@@ -140,6 +151,15 @@ class ParamMerge:
         peers = [p for p, _ in self._reads.pop(name, [])]
         return [Outgoing(self._value_msg(name), p) for p in peers] or [
             Outgoing(self._value_msg(name), None)]
+
+    def _late_firmware(self) -> None:
+        """The firmware answered after it was taken to have no parameters: its whole list is
+        asked for at the next poll(), and the merged table is listed again to every station
+        that had the VFO-only one or is being sent it."""
+        self.state, self._relist = FETCH, True
+        for peer in self._listed:
+            if peer not in self._waiting_lists:
+                self._waiting_lists.append(peer)
 
     def _ready(self) -> None:
         self.state = READY
@@ -223,6 +243,9 @@ class ParamMerge:
         if self.fw_count is None:
             if now_s - self._asked_s >= ABSENT_AFTER_S:
                 self._ready()  # no firmware parameters: the VFO list alone
+            elif now_s - self._last_ask_s >= ASK_EVERY_S:
+                self._last_ask_s = now_s
+                return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
             return []
         if now_s - self._progress_s < STALL_S:
             return []
@@ -238,6 +261,8 @@ class ParamMerge:
                 for i in batch]
 
     def _queue_list(self, peer: Peer) -> None:
+        if peer not in self._listed:
+            self._listed.append(peer)
         self._lists = deque(e for e in self._lists if e[1] != peer)
         self._lists.extend((i, peer) for i in range(self.count))
 
