@@ -11,7 +11,9 @@ simulator, `tick(); time.sleep(T)`, the same Service doing the same work per tic
 Period error = tick start - k-th deadline t0 + k T (for the naive loop this includes its drift:
 it never looks at the clock). Overruns: the Service's Deadlines count; for the naive loop the
 periods it lost against the nominal rate. At 100 Hz, the rate with targets, the figures are
-the median of three runs. Rows named "what-if" or "floor" are not the product: they measure a
+the median of three runs, each with the bare clock loop beside it for the tail's yardstick; the
+CPU share is the median of three more runs of the service alone (the bare loop, another 100 Hz
+process, raises it; the other row shows by how much). Rows named "what-if" or "floor" are not the product: they measure a
 proposed change (or the bare platform, in a separate run beside the service, with each
 service overrun matched against the bare loop's stalls) to show what it would give.
 
@@ -72,6 +74,11 @@ def _side_seconds(cfg: BenchConfig) -> float:
     return 1.0 if cfg.tiny else (3.0 if cfg.quick else 10.0)
 
 
+def _cpu_seconds(cfg: BenchConfig) -> float:
+    """The 100 Hz runs the CPU share target is judged on (the service alone, median of 3)."""
+    return 1.0 if cfg.tiny else (3.0 if cfg.quick else 20.0)
+
+
 def bench_loop(cfg: BenchConfig) -> Result:
     res = Result()
     secs = _seconds(cfg)
@@ -85,6 +92,12 @@ def bench_loop(cfg: BenchConfig) -> Result:
         runs = [_service_run(rate, side, floor=rate == 100.0 and not cfg.tiny)
                 for _ in range(n_runs)]
         svc = median_run(runs)
+        # The CPU share of the targeted rate comes from runs of the service alone: the bare
+        # loop beside the tail runs is an instrument, and it raises the service's CPU (paired
+        # 10 s runs, 2026-12-23: 2.92 % alone, 3.45 % beside it, mean of 6).
+        alone = [_service_run(rate, _cpu_seconds(cfg)) for _ in range(n_runs)] if (
+            rate == 100.0 and not cfg.tiny) else runs
+        cpu = median_run(alone).cpu_share
         nai = _naive_run(rate, _side_seconds(cfg))
         if rate == 100.0:
             svc100 = svc
@@ -105,9 +118,17 @@ def bench_loop(cfg: BenchConfig) -> Result:
             Row(f"{hz} period error max", svc.err_max_s, "ms", nai.err_max_s, "naive", scale=1e3),
             Row(f"{hz} overruns", svc.overruns, "", nai.overruns, "naive: lost periods",
                 at_most(0, "0") if tgt else None),
-            Row(f"{hz} CPU share of one core", svc.cpu_share, "%", nai.cpu_share, "naive",
+            Row(f"{hz} CPU share of one core", cpu, "%", nai.cpu_share, "naive",
                 at_most(0.03, "<= 3 %") if tgt else None, scale=100.0),
         ]
+        if alone is not runs:
+            res.rows.append(Row(f"{hz} CPU share beside the bare clock loop (the tail runs)",
+                                svc.cpu_share, "%", cpu, "alone", scale=100.0))
+            res.notes.append(
+                f"{hz} CPU share, median of {len(alone)} runs of {_cpu_seconds(cfg):g} s alone: "
+                + ", ".join(f"{r.cpu_share * 100:.2f}" for r in alone) + " %; beside the bare "
+                "clock loop (the tail runs): " + ", ".join(f"{r.cpu_share * 100:.2f}" for r in runs)
+                + " %")
         if tgt and all(r.floor is not None for r in runs):
             ratios = [r.err_p999_s / r.floor.err_p999_s for r in runs  # type: ignore[union-attr]
                       if r.floor.err_p999_s > 0]  # type: ignore[union-attr]

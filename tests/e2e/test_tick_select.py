@@ -89,3 +89,42 @@ def test_a_tick_after_the_loops_wait_reads_the_stamped_link_alone(rig) -> None:
     reads.clear()
     _tick(svc)  # a tick that looks: the datagram is there
     assert reads == ["gcs"] and svc.gcs[0].connected
+
+
+def test_the_fds_kept_between_ticks_follow_a_lost_and_new_connection(rig) -> None:
+    """fds()/stamped_fd() are worked out again only when a link's fd may have changed: the
+    firmware's TCP connection dropping, coming back on a new socket, a link closing."""
+    svc, fw, _gcs, _reads = rig
+    v = svc.vehicle
+    first = v.fileno()
+    assert first in svc.fds() and svc.stamped_fd() == first
+    assert svc.fds() is svc.fds()  # kept, not rebuilt, while nothing changed
+    port = socket_of(fw)
+    fw.close()  # the firmware side goes away: the client sees EOF at its next read
+    end = time.monotonic() + 2.0
+    while v.fileno() is not None and time.monotonic() < end:
+        _tick(svc)
+        time.sleep(0.002)
+    assert v.fileno() is None
+    assert svc.fds() == [svc.gcs[0].fileno()] and svc.stamped_fd() is None
+    server = open_link(f"tcpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    try:
+        end = time.monotonic() + 5.0
+        while v.fileno() is None and time.monotonic() < end:
+            svc.wall.advance(0.1)  # type: ignore[attr-defined]
+            svc.tick(svc.wall.now(), svc.wall.now())  # the reconnect is paced by this clock
+            server.poll(time.monotonic())
+            time.sleep(0.01)
+        assert v.fileno() is not None
+        assert svc.fds() == [v.fileno(), svc.gcs[0].fileno()]
+        assert svc.stamped_fd() == v.fileno()
+    finally:
+        server.close()
+    gcs_fd = svc.gcs[0].fileno()
+    svc.gcs[0].close()
+    assert gcs_fd not in svc.fds() and svc.fds() == [v.fileno()]
+
+
+def socket_of(server: Link) -> int:
+    """The port a tcpin link listens on."""
+    return int(server.local_address[1])

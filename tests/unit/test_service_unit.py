@@ -46,6 +46,8 @@ class FakeLink(Link):
         super().__init__("fake:", source_system, source_component)
         self.inbox: list[Any] = []
         self.sent: list[Any] = []
+        self._wire = mav.MAVLink(None)
+        self._wire.robust_parsing = True
         self._connected_now()  # on_connect fires at the first poll, as for a real link
 
     def fileno(self) -> int | None:
@@ -56,13 +58,11 @@ class FakeLink(Link):
             out.extend(self.inbox)
         self.inbox.clear()
 
-    def send(self, msg: Any) -> bool:
-        ok = super().send(msg)  # packs with link.mav, as the real links do
-        if ok:
-            self.sent.append(msg)
-        return ok
-
     def _write(self, data: bytes) -> bool:
+        """What went out, as the far end decodes it (the service refills some messages)."""
+        if self.connected:
+            self.sent += [m for m in self._wire.parse_buffer(bytes(data)) or ()
+                          if m.get_type() != "BAD_DATA"]
         return self.connected
 
     def _close_transport(self) -> None:

@@ -31,7 +31,6 @@ _V2 = mav.PROTOCOL_MARKER_V2
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id lo/hi
 _CRC = struct.Struct("<H")
 _crc16 = mav.mcrf4xx  # fastcrc's C CRC-16/MCRF4XX, as pymavlink's x25crc uses; None without it
-_Header = mav.MAVLink_header
 _IDLE_V2 = mav.HEADER_LEN_V2 + 2
 
 
@@ -110,7 +109,12 @@ def parse_buffer(parser: Any, data: Any) -> list[Any] | None:
         m._msgbuf = frame
         m._payload = frame[6:-2]
         m._crc = crc
-        m._header = _Header(msg_id, incompat, compat, mlen, seq, src_sys, src_comp)
+        h = m._header  # the constructor's own, filled in (incompat is 0, msgId the class's)
+        h.mlen = mlen
+        h.seq = seq
+        h.srcSystem = src_sys
+        h.srcComponent = src_comp
+        h.compat_flags = compat
         out.append(m)
         pos = end
     if pos:

@@ -23,7 +23,6 @@ from vfo_rt.io.fast_decode import HOT_IDS
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 _crc16 = mav.mcrf4xx
-_Header = mav.MAVLink_header
 
 
 class _Packer:
@@ -66,7 +65,13 @@ def send(parser: Any, msg: Any) -> bool:
     crc = _crc16(pk.crc_extra, _crc16(memoryview(buf)[1:], 0xFFFF))
     buf += _CRC.pack(crc)
     msg._payload = stripped
-    msg._header = _Header(msg_id, 0, 0, mlen, seq, parser.srcSystem, parser.srcComponent)
+    h = msg._header  # refilled, not rebuilt: what pymavlink's pack would leave in a new one
+    h.msgId = msg_id
+    h.incompat_flags = h.compat_flags = 0
+    h.mlen = mlen
+    h.seq = seq
+    h.srcSystem = parser.srcSystem
+    h.srcComponent = parser.srcComponent
     msg._msgbuf = buf
     msg._crc = crc
     frame = bytes(buf)

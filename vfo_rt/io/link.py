@@ -38,6 +38,20 @@ RX_CHUNK = 65536
 _EMPTY_FRAME_LEN = mavlink.HEADER_LEN_V1 + 2  # the parser's idle "expected_length"
 _HAS_EPOLL = hasattr(select, "epoll")
 
+# Moves whenever some link's fileno() or arrival_stamps may have changed (a transport opened or
+# closed, stamps switched): a caller that keeps the fds it waits on looks at one number a tick.
+_fd_changes = 0
+
+
+def fd_changes() -> int:
+    """A count that moves when any link's fileno() / arrival_stamps may have changed."""
+    return _fd_changes
+
+
+def _fds_changed() -> None:
+    global _fd_changes
+    _fd_changes += 1
+
 
 
 @dataclass
@@ -322,6 +336,7 @@ class Link:
         self._closed = True
         self.connected = False
         self._close_transport()
+        _fds_changed()
         if first:
             for obs in list(self._observers):
                 obs.link_closed(self)

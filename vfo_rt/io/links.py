@@ -41,6 +41,7 @@ from vfo_rt.io.link import (
     MAVLink,
     MAVLinkMessage,
     _Stream,
+    fd_changes,
 )
 from vfo_rt.io.stream_links import SerialLink, TcpClientLink, TcpServerLink
 from vfo_rt.io.udp_link import UdpLink
@@ -52,7 +53,7 @@ FORMS = (
 __all__ = [
     "CONNECT_TIMEOUT_S", "FORMS", "RECONNECT_S", "RX_CHUNK", "TCP_MAX_CLIENTS", "UDP_PEER_TTL_S",
     "Link", "LinkObserver", "LinkOpenError", "LinkStats", "MAVLink", "MAVLinkMessage",
-    "SerialLink", "TcpClientLink", "TcpServerLink", "UdpLink", "_Stream", "open_link",
+    "SerialLink", "TcpClientLink", "TcpServerLink", "UdpLink", "_Stream", "fd_changes", "open_link",
 ]
 
 def _bad(url: str, why: str) -> ValueError:

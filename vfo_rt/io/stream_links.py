@@ -26,6 +26,7 @@ from vfo_rt.io.link import (
     LinkOpenError,
     MAVLinkMessage,
     _addr,
+    _fds_changed,
     _new_mav,
     _reset_parser,
     _Stream,
@@ -195,6 +196,7 @@ class TcpClientLink(_RetryingStreamLink):
             return False
         _reset_parser(self.mav)
         self._st = _Stream(s.send, self.mav, self._addr, s)
+        _fds_changed()
         self._connected_now()
         return True
 
@@ -207,6 +209,7 @@ class TcpClientLink(_RetryingStreamLink):
             self._stamps = on
         except OSError:
             self._stamps = False
+        _fds_changed()
 
     def set_arrival_stamps(self, on: bool) -> None:
         self._want_stamps = on
@@ -232,6 +235,7 @@ class TcpClientLink(_RetryingStreamLink):
             self._sock.close()
         self._sock = None
         self._st = None
+        _fds_changed()
 
 
 class SerialLink(_RetryingStreamLink):
@@ -271,6 +275,7 @@ class SerialLink(_RetryingStreamLink):
         self._ser = ser
         _reset_parser(self.mav)
         self._st = _Stream(lambda data: os.write(fd, data), self.mav, self.device, ser)
+        _fds_changed()
         self._connected_now()
         return True
 
@@ -285,6 +290,7 @@ class SerialLink(_RetryingStreamLink):
                 pass  # the device may already be gone; the fd is released either way
         self._ser = None
         self._st = None
+        _fds_changed()
 
 
 # ------------------------------------------------------------------------------------------------

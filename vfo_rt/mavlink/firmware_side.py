@@ -98,6 +98,9 @@ class FirmwareSide:
         self._origin_tries = 0
         self._next_origin_s: float | None = None
         self.others = OtherControllers(sysid, fw_sysid)  # another controller on this firmware
+        self._setpoint = mav.MAVLink_set_position_target_local_ned_message(
+            0, fw_sysid, fw_compid, mav.MAV_FRAME_BODY_NED, SETPOINT_TYPE_MASK,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     # ---- input -------------------------------------------------------------------------
     def handle(self, msg: Any, wall_s: float) -> bool:
@@ -277,10 +280,15 @@ class FirmwareSide:
 
     # ---- output ------------------------------------------------------------------------
     def setpoint(self, u1_radps: float, u2_mps: float, time_boot_ms: int) -> Any:
-        return mav.MAVLink_set_position_target_local_ned_message(
-            time_boot_ms & 0xFFFFFFFF, self.fw_sysid, self.fw_compid, mav.MAV_FRAME_BODY_NED,
-            SETPOINT_TYPE_MASK, 0.0, 0.0, 0.0, u2_mps, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, u1_radps,
-        )
+        """SET_POSITION_TARGET_LOCAL_NED, body frame, forward speed + yaw rate only.
+
+        One message object is kept and refilled (every tick, up to 500 Hz: a new one costs
+        three constructors): what this returns holds until the next call, and is sent at once."""
+        m = self._setpoint
+        m.time_boot_ms = time_boot_ms & 0xFFFFFFFF
+        m.vx = u2_mps
+        m.yaw_rate = u1_radps
+        return m
 
     def stream_requests(self, rate_hz: float, wall_s: float | None = None) -> list[Any]:
         """The service wants pose streams at `rate_hz` (it asks on link-up and while odometry

@@ -23,7 +23,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from vfo_rt.io.clock import Clock, WallClock
-from vfo_rt.io.links import Link
+from vfo_rt.io.links import Link, fd_changes
 from vfo_rt.mavlink import firmware_side as fwe
 from vfo_rt.mavlink import modes
 from vfo_rt.mavlink.commands import CommandServer, Result
@@ -100,6 +100,9 @@ class Service(Pilot):
     ) -> None:
         self.cfg = config
         self.vehicle = vehicle
+        self._fd_key = -1  # fd_changes() when _fds / _stamped_fd were worked out
+        self._fds: list[int] = []
+        self._stamped_fd: int | None = None
         # the vehicle-clock loop wakes on each sample and reads it at once: no stamps needed
         vehicle.set_arrival_stamps(config.clock != "vehicle")
         self.gcs = list(gcs)
@@ -445,19 +448,29 @@ class Service(Pilot):
             return None
 
     def fds(self) -> list[int]:
-        """File descriptors of every link, for select()."""
+        """File descriptors of every link, for select() (kept while no link's fd changed: the
+        loop asks every tick). The caller must not change the list."""
+        if self._fd_key != fd_changes():
+            self._refresh_fds()
+        return self._fds
+
+    def stamped_fd(self) -> int | None:
+        """The firmware link's fd when its reads carry the kernel's arrival times (TCP on
+        Linux): the wall-clock loop then need not wake up for its data, the tick reads it."""
+        if self._fd_key != fd_changes():
+            self._refresh_fds()
+        return self._stamped_fd
+
+    def _refresh_fds(self) -> None:
+        self._fd_key = fd_changes()
         fds = []
         for link in (self.vehicle, *self.gcs):
             fd = link.fileno()
             if fd is not None:
                 fds.append(fd)
-        return fds
-
-    def stamped_fd(self) -> int | None:
-        """The firmware link's fd when its reads carry the kernel's arrival times (TCP on
-        Linux): the wall-clock loop then need not wake up for its data, the tick reads it."""
+        self._fds = fds
         v = self.vehicle
-        return v.fileno() if v.arrival_stamps else None
+        self._stamped_fd = v.fileno() if v.arrival_stamps else None
 
     def close(self) -> None:
         if self._planner is not None:  # an upload still being planned is dropped, unanswered
