@@ -69,8 +69,8 @@ def _seconds(cfg: BenchConfig) -> float:
 
 
 def _side_seconds(cfg: BenchConfig) -> float:
-    """The runs without a target (other rates, naive, what-ifs): shorter, so a full run stays
-    within 10 minutes."""
+    """The runs without a target (other rates, naive, what-ifs): shorter, so a full run takes
+    about 10 minutes."""
     return 1.0 if cfg.tiny else (3.0 if cfg.quick else 10.0)
 
 
