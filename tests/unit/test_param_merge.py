@@ -193,9 +193,8 @@ def test_a_firmware_that_answers_late_is_fetched_and_listed_again():
     assert merge.handle_firmware(fw.value("GUID_TIMEOUT"), t + 1) == []  # no broadcast spray
     assert merge.state == pm.FETCH
     out = merge.poll(t + 1)
-    assert [m.get_type() for m in out.to_firmware] == ["PARAM_REQUEST_LIST"]
-    assert out.to_stations == []
-    for m in fw.answer(out.to_firmware):
+    assert out.to_firmware == [] and out.to_stations == []  # its list is on its way
+    for m in fw.answer([mav.MAVLink_param_request_list_message(1, 1)]):
         merge.handle_firmware(m, t + 1)
     assert merge.state == pm.READY and merge.count == len(merge.vfo.store) + 4
     sent = []
@@ -244,3 +243,14 @@ def test_a_firmware_list_that_grows_is_listed_again():
     assert {m.param_count for m in got} == {merge.count}
     assert sorted(m.param_index for m in got) == list(range(merge.count))
     assert "EK3_SRC1_YAW" in {m.param_id for m in got}
+
+
+def test_the_firmwares_first_heartbeat_asks_again_only_if_it_was_taken_as_absent():
+    merge = pm.ParamMerge(ParamServer(ParamStore(), 1, 1))
+    merge.start(0.0)
+    assert merge.firmware_heard(0.1) == []  # still fetching: the asks go on anyway
+    merge.poll(pm.ABSENT_AFTER_S)
+    assert merge.state == pm.READY and merge.fw_count is None
+    assert [m.get_type() for m in merge.firmware_heard(5.0)] == ["PARAM_REQUEST_LIST"]
+    known, _, _ = rig()
+    assert known.firmware_heard(10.0) == []  # its list is known: nothing to ask

@@ -96,6 +96,7 @@ class Rig:
                            [self.gcs], clock=self.clock, wall=self.clock)
         self.sim = new_vehicle(start)
         self.block_pose = False  # drop the firmware's pose messages (odometry loss)
+        self.silent = False  # drop everything the firmware sends (an autopilot still booting)
         self.intercept: Callable[[Any], list[Any] | None] | None = None  # fake firmware answers
         self.got: list[Any] = []  # everything the service sent to the ground station
         self.fw_got: list[Any] = []  # everything it sent to the firmware
@@ -106,7 +107,7 @@ class Rig:
     # ---- the lockstep ------------------------------------------------------------------
     def _to_fw_inbox(self, msgs: list[Any]) -> None:
         for m in msgs:
-            if self.block_pose and m.get_type() in POSE:
+            if self.silent or (self.block_pose and m.get_type() in POSE):
                 continue
             self.veh.inbox.append(stamped(FW, m))
 
@@ -857,3 +858,40 @@ def test_paper_setting_still_stops_open_loop_after_completion():
     n = len(r.fw_got)
     r.tick(20)
     assert all(m.vx == 0.0 and m.yaw_rate == 0.0 for m in r.setpoints(n))
+
+
+def test_an_autopilot_that_talks_only_after_the_link_opened_gets_its_parameters_listed():
+    """A serial link opens while the autopilot still boots: silent when asked, it is taken to
+    have no parameters; at its first heartbeat it is asked again, its list is fetched and the
+    station that had the VFO-only list gets the merged one."""
+    fw_params = [("SCHED_LOOP_RATE", 50.0), ("GUID_TIMEOUT", 3.0), ("BATT_MONITOR", 4.0)]
+    asks: list[str] = []
+
+    def autopilot(m: Any) -> list[Any] | None:
+        if m.get_type() != "PARAM_REQUEST_LIST":
+            return None
+        asks.append(m.get_type())
+        return [mav.MAVLink_param_value_message(n.encode(), v, mav.MAV_PARAM_TYPE_REAL32,
+                                                len(fw_params), i)
+                for i, (n, v) in enumerate(fw_params)]
+
+    r = Rig()
+    r.silent = True
+    r.veh.inbox.clear()  # not even its start-up messages
+    r.intercept = autopilot
+    r.tick(300)  # 3 s of silence: taken to have no parameters
+    vfo = len(r.svc.params)
+    mark = len(r.got)
+    r.send(mav.MAVLink_param_request_list_message(1, 1))
+    r.tick(5)
+    first = r.msgs("PARAM_VALUE", mark)
+    assert len(first) == vfo and {m.param_count for m in first} == {vfo}
+    n_asks = len(asks)
+    assert n_asks >= 3  # asked at link-up and again while nothing was heard
+    r.silent = False  # it has booted: heartbeats, and answers
+    mark = len(r.got)
+    r.tick(300)
+    assert len(asks) > n_asks  # its first heartbeat brought one more request
+    listed = [m for m in r.msgs("PARAM_VALUE", mark) if m.param_count == vfo + 3]
+    assert sorted(m.param_index for m in listed) == list(range(vfo + 3))
+    assert {"SCHED_LOOP_RATE", "GUID_TIMEOUT", "BATT_MONITOR"} <= {m.param_id for m in listed}

@@ -40,6 +40,7 @@ EV_ENGAGE_FAILED = "engage_failed"  # it refused, or never confirmed, arm/GUIDED
 EV_ENGAGED = "engaged"  # it is armed and in GUIDED, as engage(True) asked
 EV_ORIGIN = "origin"  # its local origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) is new or changed
 EV_ODOMETRY = "odometry"  # first ODOMETRY after a stream request: LPN/ATTITUDE can slow down
+EV_HEARD = "heard"  # its first heartbeat: it is up (a serial link opens before it may talk)
 EV_STREAMS = "streams"  # streams settled and the received rate measured (FirmwareSide.rates)
 
 GLOBAL_POSITION_US = 2e5  # 5 Hz: only for GLOBAL_POSITION_INT relayed to ground stations
@@ -127,6 +128,8 @@ class FirmwareSide:
             return self._pair(wall_s)
         if t == "HEARTBEAT":
             if msg.get_srcComponent() == self.fw_compid and msg.type != mav.MAV_TYPE_GCS:
+                if self.autopilot is None:
+                    self.events.append(EV_HEARD)
                 self.autopilot = int(msg.autopilot)
                 self.fw_mode = int(msg.custom_mode)
                 self.fw_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)

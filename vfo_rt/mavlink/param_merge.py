@@ -16,8 +16,9 @@ they talk to, the service. This merges:
   (seconds) so its count never changes mid-list. Without an answering firmware (vfo-sim has no
   parameters) the list is the VFO one alone after `ABSENT_AFTER_S`, the request repeated every
   `ASK_EVERY_S` until then (one lost on a radio link is not taken for "no parameters").
-- a firmware that answers only after that (it was still booting) is fetched then, and every
-  station that had the VFO-only list is sent the merged one.
+- a firmware that answers only after that (it was still booting: asked again at its first
+  heartbeat) is fetched then, and every station that had the VFO-only list is sent the merged
+  one.
 - a firmware PARAM_VALUE (answer to a forwarded set/read, or its own change) updates the cache
   and goes to the station that asked, or to all when nobody did, re-indexed.
 """
@@ -126,7 +127,7 @@ class ParamMerge:
         known = name in self.fw
         if count != self.fw_count:
             if self.fw_count is None and self.state == READY:
-                self._late_firmware()
+                self._late_firmware(now_s)
             elif self.fw_count is not None:
                 # its list changed size (ArduPilot adds parameters as its subsystems start,
                 # 1224 -> 1240 on SITL): indices may have moved, so it is listed again
@@ -152,14 +153,24 @@ class ParamMerge:
         return [Outgoing(self._value_msg(name), p) for p in peers] or [
             Outgoing(self._value_msg(name), None)]
 
-    def _late_firmware(self) -> None:
-        """The firmware answered after it was taken to have no parameters: its whole list is
-        asked for at the next poll(), and the merged table is listed again to every station
-        that had the VFO-only one or is being sent it."""
-        self.state, self._relist = FETCH, True
-        for peer in self._listed:
+    def firmware_heard(self, now_s: float) -> list[Any]:
+        """The firmware's first heartbeat. Taken to have no parameters (silent when asked: a
+        serial link opens before an autopilot still booting talks), it is asked once more; an
+        answer is then fetched as a late one (below)."""
+        if self.state == READY and self.fw_count is None:
+            return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
+        return []
+
+    def _late_firmware(self, now_s: float) -> None:
+        """The firmware answered after it was taken to have no parameters: it is fetched now
+        (its list is under way, answering an ask: not asked again, or it would start over;
+        holes are read by index as after a stall), and the merged table is listed again to
+        every station that had the VFO-only one or is being sent it."""
+        self.state, self._asked_s, self._progress_s, self._fill_rounds = FETCH, now_s, now_s, 0
+        for peer in [*self._listed, *(p for _, p in self._lists)]:
             if peer not in self._waiting_lists:
                 self._waiting_lists.append(peer)
+        self._lists.clear()
 
     def _ready(self) -> None:
         self.state = READY

@@ -349,6 +349,8 @@ class Service(Pilot):
                 self._send_vehicle(self.fw.slow_pose_streams())
             elif ev == fwe.EV_STREAMS:
                 self._streams_settled()
+            elif ev == fwe.EV_HEARD:
+                self._send_vehicle(self.param_merge.firmware_heard(self.wall.now()))
 
     def _no_sample_since_link_back(self) -> bool:
         return self._seq_at_link_back is not None and self.fw.odom_seq == self._seq_at_link_back
