@@ -99,7 +99,7 @@ def test_the_fds_kept_between_ticks_follow_a_lost_and_new_connection(rig) -> Non
     first = v.fileno()
     assert first in svc.fds() and svc.stamped_fd() == first
     assert svc.fds() is svc.fds()  # kept, not rebuilt, while nothing changed
-    port = socket_of(fw)
+    port = fw.local_address[1]  # the tcpin link the firmware side listens on
     fw.close()  # the firmware side goes away: the client sees EOF at its next read
     end = time.monotonic() + 2.0
     while v.fileno() is not None and time.monotonic() < end:
@@ -124,7 +124,3 @@ def test_the_fds_kept_between_ticks_follow_a_lost_and_new_connection(rig) -> Non
     svc.gcs[0].close()
     assert gcs_fd not in svc.fds() and svc.fds() == [v.fileno()]
 
-
-def socket_of(server: Link) -> int:
-    """The port a tcpin link listens on."""
-    return int(server.local_address[1])

@@ -114,8 +114,14 @@ class ParamMerge:
     # ---- firmware side ---------------------------------------------------------------
     def start(self, now_s: float) -> list[Any]:
         """Fetch the firmware's list (at link-up, and after it rebooted)."""
-        self.state, self._asked_s, self._progress_s, self._fill_rounds = FETCH, now_s, now_s, 0
+        self._begin_fetch(now_s)
         self._last_ask_s = now_s
+        return self._ask_list()
+
+    def _begin_fetch(self, now_s: float) -> None:
+        self.state, self._asked_s, self._progress_s, self._fill_rounds = FETCH, now_s, now_s, 0
+
+    def _ask_list(self) -> list[Any]:
         return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
 
     def handle_firmware(self, msg: Any, now_s: float) -> list[Outgoing]:
@@ -157,16 +163,14 @@ class ParamMerge:
         """The firmware's first heartbeat. Taken to have no parameters (silent when asked: a
         serial link opens before an autopilot still booting talks), it is asked once more; an
         answer is then fetched as a late one (below)."""
-        if self.state == READY and self.fw_count is None:
-            return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
-        return []
+        return self._ask_list() if self.state == READY and self.fw_count is None else []
 
     def _late_firmware(self, now_s: float) -> None:
         """The firmware answered after it was taken to have no parameters: it is fetched now
         (its list is under way, answering an ask: not asked again, or it would start over;
         holes are read by index as after a stall), and the merged table is listed again to
         every station that had the VFO-only one or is being sent it."""
-        self.state, self._asked_s, self._progress_s, self._fill_rounds = FETCH, now_s, now_s, 0
+        self._begin_fetch(now_s)
         for peer in [*self._listed, *(p for _, p in self._lists)]:
             if peer not in self._waiting_lists:
                 self._waiting_lists.append(peer)
@@ -256,7 +260,7 @@ class ParamMerge:
                 self._ready()  # no firmware parameters: the VFO list alone
             elif now_s - self._last_ask_s >= ASK_EVERY_S:
                 self._last_ask_s = now_s
-                return [mav.MAVLink_param_request_list_message(self.fw_sysid, self.fw_compid)]
+                return self._ask_list()
             return []
         if now_s - self._progress_s < STALL_S:
             return []
