@@ -36,6 +36,7 @@ def session(speedup: float, verbose: bool) -> str:
         h.stack.callback(gcs.close)
         gcs.wait_heartbeat()
         gcs.upload(items)
+        gcs.wait_text(r"^Mission: \d+ WP", timeout=10)  # the report follows the ACK
         try:
             gcs.upload(far)
         except MissionTransferError:

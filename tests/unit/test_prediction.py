@@ -12,7 +12,7 @@ from tests.unit.test_service_unit import ACC, Rig, sim_a
 from vfo_rt.core.planner import Waypoint, plan
 from vfo_rt.core.prediction import polyline_deviation, predict
 from vfo_rt.core.vfo import ControllerConfig
-from vfo_rt.mavlink.mission_plan import prepare_mission
+from vfo_rt.mavlink.mission_plan import predict_prepared, prepare_mission
 from vfo_rt.mavlink.modes import AUTO
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mission.route import RouteError
@@ -252,3 +252,17 @@ def test_under_way_the_prediction_starts_toward_the_current_item():
     # an item past the last way-point: driving goes on toward the last one
     last = prepare_mission(items, values(), None, (0.0, 0.0, 2.0), current_seq=9)
     assert last.prediction is not None and last.prediction.polyline_length_m == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("pose, current_seq", [(None, None), ((math.pi / 2, 3.0, 0.5), 2)])
+def test_a_plan_predicted_afterwards_is_the_plan_predicted_at_once(pose, current_seq):
+    """The service answers an upload before predicting it when nothing checks the path
+    (planning.py): the prediction made afterwards is the one prepare_mission makes."""
+    items = square_mission()
+    now = prepare_mission(items, values(), None, pose, current_seq=current_seq)
+    later = prepare_mission(items, values(), None, pose, predict=False, current_seq=current_seq)
+    assert later.prediction is None
+    done = predict_prepared(later)
+    assert done.route is later.route  # the same route object: the installed mission's
+    assert done.prediction == now.prediction and done.segment == now.segment
+    assert predict_prepared(done) is done  # already predicted: nothing to do

@@ -126,12 +126,17 @@ def _fence_refusal(fence: list[MissionItem] | None, origin: tuple[float, float] 
     return None
 
 
+# vfo-rt's upload report follows the ACK once the mission's prediction is in (about 0.1 s for
+# 20 way-points, 0.4 s for 500 on a slow machine); a vehicle that says nothing costs this wait.
+REPORT_WAIT_S = 1.0
+
+
 def _upload_plan(conn: Any, items: list[MissionItem], fence: list[MissionItem] | None,
                  target: dict[str, int]) -> list[str]:
     """Mission (and fence) to the vehicle, in the order that fits (see the module doc)."""
     def mission() -> list[str]:
         return mission_client.upload(conn, items, progress=_progress("uploading"),
-                                     said_wait_s=0.3, **target)
+                                     said_wait_s=REPORT_WAIT_S, **target)
 
     def geofence() -> list[str]:
         return mission_client.upload(conn, fence or [], mission_type=_FENCE, **target)

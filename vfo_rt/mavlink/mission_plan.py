@@ -32,8 +32,9 @@ class Prepared:
     config: ControllerConfig
     rate_hz: float
     start_pose: tuple[float, float, float]  # theta, x, y the prediction started from
-    prediction: Prediction | None  # None for an empty mission
+    prediction: Prediction | None  # None: an empty mission, or not predicted (predict=False)
     notes: tuple[str, ...]  # what the shaping did, for the operator
+    segment: int = 1  # the way-point (1..N) the prediction starts toward (start_segment)
 
 
 def default_start(items: Sequence[MissionItem], origin_latlon: tuple[float, float] | None
@@ -97,11 +98,11 @@ def prepare_mission(
         start = (th, w[0].x_m, w[0].y_m)
     corridor_m = float(values.get("VFO_CORRIDOR", 0.0))
     auto = int(values.get("VFO_AUTO_ETA", 0)) == 1
+    segment = start_segment(route, current_seq)
     if not predict and corridor_m <= 0.0 and not auto:
-        return Prepared(route, config, rate_hz, start, None, ())
+        return Prepared(route, config, rate_hz, start, None, (), segment)
     try:
-        shaped = shape(p, config, start, rate_hz, corridor_m, auto, plant,
-                       start_segment(route, current_seq))
+        shaped = shape(p, config, start, rate_hz, corridor_m, auto, plant, segment)
     except CorridorError as exc:
         pr = exc.prediction
         if exc.unchecked:
@@ -115,7 +116,18 @@ def prepare_mission(
                          ) from exc
     route = replace(route, plan=shaped.plan)
     return Prepared(route, config, rate_hz, start, shaped.prediction,
-                    eta_notes(route, corridor_m, auto))
+                    eta_notes(route, corridor_m, auto), segment)
+
+
+def predict_prepared(prep: Prepared, plant: Plant | None = None) -> Prepared:
+    """`prep` with its predicted path, for a plan prepared with predict=False (and so not
+    shaped): the same route, predicted as prepare_mission would have predicted it."""
+    p = prep.route.plan
+    if p is None or prep.prediction is not None:
+        return prep
+    shaped = shape(p, prep.config, prep.start_pose, prep.rate_hz, 0.0, False, plant,
+                   prep.segment)
+    return replace(prep, prediction=shaped.prediction)
 
 
 def eta_notes(route: Route, corridor_m: float, auto: bool) -> tuple[str, ...]:

@@ -89,6 +89,10 @@ class Fencing:
                 origin = (home.x, home.y)
         return origin
 
+    def _fence_guards(self) -> bool:
+        """Would the fence check a mission's predicted path now (enabled, with zones)?"""
+        return self.fence_enabled and not self.fence.empty
+
     def _path_breach(self, prep: Prepared | None, fence: Fence) -> Any:
         if fence.empty or prep is None or not self.fence_enabled:
             return None

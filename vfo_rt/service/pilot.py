@@ -93,7 +93,8 @@ class Pilot(Fencing, MissionPlanning):
         self._stepped_seq = -1
         self._reported_passes = 0
         self._prepared: Prepared | None = None  # the last mission planned, with its prediction
-        self._planner: Executor | None = None  # plans uploads made under way
+        self._planner: Executor | None = None  # plans uploads under way, predicts reports
+        self._report = None
         self._init_fencing()
 
     # ---- the driving state, read --------------------------------------------------------
@@ -393,8 +394,7 @@ class Pilot(Fencing, MissionPlanning):
             seg = start_segment(route, self.missions.current_seq)
         self._install_route(route, seg, keep=keep)
         self._mission_dirty = True
-        for text in self._prediction_texts(route):
-            self._outbox += statustext(SEV_INFO, text)
+        self._say_report(route)
         # the mission server makes this item current
         return route.plan.waypoints[seg - 1].seq if route.plan is not None else None
 
@@ -435,8 +435,7 @@ class Pilot(Fencing, MissionPlanning):
             route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
         self._install_route(route, seg, keep=keep)
         self._outbox += statustext(SEV_INFO, f"Re-planned after {why}")
-        for text in self._prediction_texts(route)[1:]:
-            self._outbox += statustext(SEV_INFO, text)
+        self._say_report(route, skip=1)
 
     def _on_set_current_msg(self, seq: int) -> bool:
         return self.set_mission_current(seq)[0] == ACCEPTED

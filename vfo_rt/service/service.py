@@ -218,6 +218,7 @@ class Service(Pilot):
 
     def job_protocols(self, loop_s: float, wall_s: float) -> None:
         self._outbox += self._missions_changed(self.missions.poll(wall_s))
+        self.poll_report()
         self._outbox += self.param_server.poll(wall_s)
         routed = self.param_merge.poll(wall_s)
         self._outbox += routed.to_stations
