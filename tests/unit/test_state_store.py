@@ -78,3 +78,20 @@ def test_other_version_is_not_trusted(tmp_path):
 def test_bad_names_refused(tmp_path):
     with pytest.raises(ValueError):
         StateStore(tmp_path).save("../x", 1)
+
+
+def test_mission_items_are_stored_field_for_field():
+    """persistence stores item_dicts(items): what dataclasses.asdict gives, in field order,
+    and MissionItem(**d) gives the items back."""
+    import dataclasses
+
+    from vfo_rt.mission.items import MissionItem, item_dicts
+
+    items = [MissionItem(0, 1, 16, x=0.5, y=-1.25), MissionItem(
+        1, 6, 16, current=1, autocontinue=0, param1=1.0, param2=0.05, param3=-2.0,
+        param4=float("inf"), x=52.1, y=21.2, z=3.0, mission_type=1)]
+    got = item_dicts(items)
+    assert got == [dataclasses.asdict(i) for i in items]
+    assert [list(d) for d in got] == [[f.name for f in dataclasses.fields(MissionItem)]] * 2
+    assert [MissionItem(**d) for d in got] == items
+    assert item_dicts([]) == []

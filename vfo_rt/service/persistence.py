@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ from vfo_rt.core.geo import valid_origin
 from vfo_rt.io.state_store import BackgroundSaver, StateStore
 from vfo_rt.mavlink.mission_server import MissionRejected
 from vfo_rt.mavlink.params import ParamStore
-from vfo_rt.mission.items import MissionItem
+from vfo_rt.mission.items import MissionItem, item_dicts
 from vfo_rt.mission.route import Route
 
 log = logging.getLogger("vfo_rt.service.persistence")
@@ -40,8 +39,9 @@ class Persistence:
         self._save("params", params.snapshot())
 
     def save_mission(self, items: list[MissionItem], current: int, origin: Origin | None) -> None:
-        self._save("mission", {"items": [asdict(i) for i in items], "current": current,
-                               "origin": origin})
+        if self._saver is not None:  # with --no-state, not even the snapshot
+            self._save("mission", {"items": item_dicts(items), "current": current,
+                                   "origin": origin})
 
     def load_mission(self, validate: Callable[[list[MissionItem]], Route],
                      set_origin: Callable[[Origin | None], None]
@@ -65,7 +65,8 @@ class Persistence:
 
     def save_fence(self, items: list[MissionItem], origin: Origin | None) -> None:
         """The fence items (MAV_MISSION_TYPE_FENCE) and the origin they were built about."""
-        self._save("fence", {"items": [asdict(i) for i in items], "origin": origin})
+        if self._saver is not None:
+            self._save("fence", {"items": item_dicts(items), "origin": origin})
 
     def load_fence(self) -> tuple[list[MissionItem], Origin | None] | None:
         """The stored fence (items, origin), or None (none stored, or a damaged file)."""
