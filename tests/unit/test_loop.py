@@ -110,6 +110,26 @@ def test_the_loop_runs_with_start_up_objects_frozen_and_hands_them_back():
     assert gc.get_freeze_count() == 0
 
 
+@pytest.mark.parametrize("vehicle_clock", [False, True])
+def test_the_loop_takes_the_gil_back_quickly_while_it_runs_and_restores_the_interval(
+        vehicle_clock: bool):
+    """A planning thread predicting a mission gives the GIL up within GIL_SWITCH_S of the
+    loop asking for it, not CPython's 5 ms; the interpreter's own setting is back after."""
+    import sys
+
+    from tests.unit.loop_host import FakeHost
+    from vfo_rt.service.loop import GIL_SWITCH_S, Loop
+
+    seen: list[float] = []
+    before = sys.getswitchinterval()
+    assert before > GIL_SWITCH_S
+    host = FakeHost(lambda h, t: seen.append(sys.getswitchinterval()),
+                    lambda h, read: seen.append(sys.getswitchinterval()))
+    Loop(host, phase_lock=False).run(vehicle_clock, max_ticks=3)
+    assert seen and seen == pytest.approx([GIL_SWITCH_S] * len(seen))
+    assert sys.getswitchinterval() == before
+
+
 def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
     """run() again (as a caller running in slices does) goes on where the last one stopped:
     the grid the phase lock moved onto the firmware's samples, and what it and the spin

@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 from collections import deque
-from collections.abc import Collection
-from contextlib import nullcontext
+from collections.abc import Collection, Iterator
+from contextlib import contextmanager, nullcontext
 from typing import Any, Protocol
 
 from vfo_rt.io import sched_slice
@@ -64,6 +65,9 @@ class Host(Protocol):
     def tick(self, loop_s: float, wall_s: float, waited: bool = False) -> None: ...
 
 
+# While the planning thread predicts a mission, the loop's thread gets the GIL back within
+# this long of asking for it (CPython's default is 5 ms; the prediction gives it up then).
+GIL_SWITCH_S = 0.0001
 SPIN_MARGIN_S = 0.00015  # at most this last stretch before a deadline is spun, not slept
 VEHICLE_POLL_S = 0.01  # vehicle clock: how long to wait for a sample before wall-time work
 WALL_JOBS_S = 0.02  # vehicle clock, no samples: ground-station jobs at least this often
@@ -134,6 +138,17 @@ class PhaseLock:
         return delta
 
 
+@contextmanager
+def _gil_switch(interval_s: float) -> Iterator[None]:
+    """sys.setswitchinterval(interval_s) while inside; the previous one after."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(min(before, interval_s))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
+
+
 def _shift_grid(dl: Deadlines, delta: float, now: float) -> None:
     """Move the grid by delta; never so that the next deadline is already past."""
     if dl.next() + delta < now + SPIN_MARGIN_S:
@@ -160,7 +175,7 @@ class Loop:
     def run(self, vehicle_clock: bool, stop: Any = None, max_ticks: int | None = None) -> None:
         # Collected once: a run() that follows another keeps the grid's phase (~10 ms otherwise)
         first, self._collected = not self._collected, True
-        with start_up_objects_frozen(collect=first):
+        with start_up_objects_frozen(collect=first), _gil_switch(GIL_SWITCH_S):
             if vehicle_clock:
                 self.run_vehicle_clock(stop, max_ticks)
             else:
