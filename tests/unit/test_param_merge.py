@@ -254,3 +254,47 @@ def test_the_firmwares_first_heartbeat_asks_again_only_if_it_was_taken_as_absent
     assert [m.get_type() for m in merge.firmware_heard(5.0)] == ["PARAM_REQUEST_LIST"]
     known, _, _ = rig()
     assert known.firmware_heard(10.0) == []  # its list is known: nothing to ask
+
+
+def test_a_firmware_rebooted_on_the_same_link_is_fetched_again_and_its_changes_told():
+    """A serial line: the service's heartbeat goes on, so a station keeps its list. After the
+    reboot the list is fetched again, a value that changed reaches every station (once, with
+    its merged index), the unchanged ones are not sprayed, and the table keeps its shape."""
+    merge, fw, t = rig()
+    before = station_list(merge, t)
+    fw.params["GUID_TIMEOUT"] = 5.0  # a value that takes effect at boot, changed before it
+    fw.params["WP_SPEED"] = 9.0  # shadowed by the VFO one: not the stations' business
+    asks = merge.firmware_restarted(t)
+    assert [m.get_type() for m in asks] == ["PARAM_REQUEST_LIST"]
+    assert merge.state == pm.FETCH
+    told = []
+    for m in fw.answer(asks):
+        told += merge.handle_firmware(m, t)
+    assert [(o.dest, o.msg.param_id, o.msg.param_value, o.msg.param_index) for o in told] == [
+        (None, "GUID_TIMEOUT", 5.0, merge.index_of("GUID_TIMEOUT"))]
+    assert merge.state == pm.READY
+    after = station_list(merge, t)
+    assert [(m.param_id, m.param_index) for m in after] == [
+        (m.param_id, m.param_index) for m in before]
+    assert {m.param_id: m.param_value for m in after}["GUID_TIMEOUT"] == 5.0
+    assert merge.firmware_restarted(t) != []  # each reboot fetches again
+
+
+def test_a_rebooted_firmware_that_stays_silent_keeps_the_table_it_had():
+    merge, fw, t = rig()
+    n = merge.count
+    merge.firmware_restarted(t)
+    for _ in range(20):  # it never answers: the holes are asked for, then it is left as it was
+        t += 0.5
+        merge.poll(t)
+    assert merge.state == pm.READY and merge.count == n
+    assert merge.name_at(merge.index_of("GUID_TIMEOUT")) == "GUID_TIMEOUT"
+
+
+def test_a_reboot_during_a_fetch_leaves_the_fetch_to_go_on():
+    merge = pm.ParamMerge(ParamServer(ParamStore(), 1, 1))
+    merge.start(0.0)
+    assert merge.firmware_restarted(0.1) == []  # already asking: the fetch goes on
+    merge.poll(pm.ABSENT_AFTER_S)
+    assert merge.state == pm.READY and merge.fw_count is None
+    assert [m.get_type() for m in merge.firmware_restarted(5.0)] == ["PARAM_REQUEST_LIST"]

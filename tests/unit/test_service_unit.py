@@ -569,6 +569,41 @@ def test_firmware_clock_going_back_is_a_reboot(loaded: Rig):
     assert "Firmware restarted" in r.texts()
 
 
+def test_a_reboot_on_the_same_link_fetches_the_firmware_parameters_again(loaded: Rig):
+    """Its clock goes back with no link drop (a serial line): the list is asked for again
+    and a value that changed across the reboot reaches the station; before the fix the cache
+    kept the old one and nothing was asked."""
+    fw_params = {"SCHED_LOOP_RATE": 50.0, "GUID_TIMEOUT": 3.0}
+    asks: list[float] = []
+
+    def autopilot(m: Any) -> list[Any] | None:
+        if m.get_type() != "PARAM_REQUEST_LIST":
+            return None
+        asks.append(r.clock.now())
+        return [mav.MAVLink_param_value_message(n.encode(), v, mav.MAV_PARAM_TYPE_REAL32,
+                                                len(fw_params), i)
+                for i, (n, v) in enumerate(fw_params.items())]
+
+    r = loaded
+    r.intercept = autopilot
+    r.veh.drop()  # a reconnect: the fetch at link-up, with the autopilot answering
+    r.tick(30)
+    r.veh.come_back()
+    r.tick(100)
+    assert asks and r.svc.param_merge.fw["GUID_TIMEOUT"].value == 3.0
+    driving(r)
+    n_asks, mark = len(asks), len(r.got)
+    fw_params["GUID_TIMEOUT"] = 5.0
+    r.sim.now_ms = 0  # reboot without the link dropping
+    r.sim.streams._next = dict.fromkeys(r.sim.streams._next, 0)
+    r.tick(20)
+    assert "Firmware restarted" in r.texts(mark)
+    assert len(asks) == n_asks + 1  # asked again, once
+    told = [m for m in r.msgs("PARAM_VALUE", mark) if m.param_id == "GUID_TIMEOUT"]
+    assert [m.param_value for m in told] == [5.0]
+    assert not [m for m in r.msgs("PARAM_VALUE", mark) if m.param_id == "SCHED_LOOP_RATE"]
+
+
 def test_a_reboot_read_with_its_disarmed_heartbeat_is_told_as_a_reboot(loaded: Rig):
     r = driving(loaded)
     mark = len(r.got)

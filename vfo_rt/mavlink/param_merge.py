@@ -21,6 +21,9 @@ they talk to, the service. This merges:
   one.
 - a firmware PARAM_VALUE (answer to a forwarded set/read, or its own change) updates the cache
   and goes to the station that asked, or to all when nobody did, re-indexed.
+- a firmware that rebooted on the same link (a serial line: the service's heartbeat goes on, so
+  a station keeps the list it has) is fetched again, and each value that came back changed is
+  sent to every station, as a change it made itself would be.
 """
 
 from __future__ import annotations
@@ -85,6 +88,8 @@ class ParamMerge:
         self._listed: list[Peer] = []  # stations that were sent a list (to re-list if it grows)
         self._reads: dict[str, list[tuple[Peer, float]]] = {}  # forwarded reads by name
         self._relist = False  # the firmware's count changed: list it again at poll()
+        self._refetch = False  # fetching again after a reboot: changed values are told
+        self._seen: set[int] = set()  # the indices heard again since the refetch began
 
     # ---- the merged table ------------------------------------------------------------
     @property
@@ -130,7 +135,8 @@ class ParamMerge:
             return []
         name = field_str(msg.param_id)
         count, index = int(msg.param_count), int(msg.param_index)
-        known = name in self.fw
+        old = self.fw.get(name)
+        known = old is not None
         if count != self.fw_count:
             if self.fw_count is None and self.state == READY:
                 self._late_firmware(now_s)
@@ -139,10 +145,13 @@ class ParamMerge:
                 # 1224 -> 1240 on SITL): indices may have moved, so it is listed again
                 self._fw_names = {}
                 self._relist = True
+                self._refetch = False  # listed again whole: no changes to tell one by one
                 self.state = FETCH
             self.fw_count = count
         if 0 <= index < count:
             self._fw_names[index] = name
+            if self._refetch:
+                self._seen.add(index)
         elif known:
             index = self.fw[name].fw_index
         self.fw[name] = FwParam(float(msg.param_value), int(msg.param_type), index)
@@ -150,9 +159,13 @@ class ParamMerge:
         if not known and index >= 0:
             self._rebuild()
         if self.state == FETCH:
-            if len(self._fw_names) >= count:
+            told = []
+            if self._refetch and old is not None and old.value != msg.param_value \
+                    and not self.is_vfo(name) and name in self._index:
+                told = [Outgoing(self._value_msg(name), None)]  # changed across the reboot
+            if len(self._seen if self._refetch else self._fw_names) >= count:  # every index
                 self._ready()
-            return []
+            return told
         if self.is_vfo(name) or name not in self._index:
             return []  # shadowed: the name means the VFO parameter; or not in its list
         peers = [p for p, _ in self._reads.pop(name, [])]
@@ -164,6 +177,19 @@ class ParamMerge:
         serial link opens before an autopilot still booting talks), it is asked once more; an
         answer is then fetched as a late one (below)."""
         return self._ask_list() if self.state == READY and self.fw_count is None else []
+
+    def firmware_restarted(self, now_s: float) -> list[Any]:
+        """The firmware rebooted on the same link (its clock went back): a value that takes
+        effect at boot, or a reset, may differ now, so its list is fetched again (stations
+        asking meanwhile wait, as at link-up). A fetch under way goes on as it is; one taken
+        to have no parameters is asked once, as at its first heartbeat."""
+        if self.state != READY:
+            return []
+        if self.fw_count is None:
+            return self._ask_list()
+        self._refetch = True  # the table stays as it is until each index is heard again
+        self._seen = set()
+        return self.start(now_s)
 
     def _late_firmware(self, now_s: float) -> None:
         """The firmware answered after it was taken to have no parameters: it is fetched now
@@ -178,6 +204,7 @@ class ParamMerge:
 
     def _ready(self) -> None:
         self.state = READY
+        self._refetch = False
         self._rebuild()
         for peer in self._waiting_lists:
             self._queue_list(peer)
@@ -267,13 +294,18 @@ class ParamMerge:
         if self._fill_rounds >= FILL_ROUNDS:
             self._ready()  # the list as far as it came
             return []
-        missing = [i for i in range(self.fw_count) if i not in self._fw_names]
+        missing = self._missing(self.fw_count)
         batch = missing[:MISSING_PER_POLL]
         if len(missing) <= MISSING_PER_POLL:
             self._fill_rounds += 1
         self._progress_s = now_s
         return [mav.MAVLink_param_request_read_message(self.fw_sysid, self.fw_compid, b"", i)
                 for i in batch]
+
+    def _missing(self, count: int) -> list[int]:
+        """The firmware's indices not heard yet in this fetch."""
+        heard = self._seen if self._refetch else self._fw_names
+        return [i for i in range(count) if i not in heard]
 
     def _queue_list(self, peer: Peer) -> None:
         if peer not in self._listed:

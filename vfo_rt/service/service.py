@@ -332,6 +332,7 @@ class Service(Pilot):
             if ev == fwe.EV_RESTARTED:
                 self._outbox += statustext(SEV_WARN, "Firmware restarted")
                 self._firmware_gone("firmware restarted")
+                self._send_vehicle(self.param_merge.firmware_restarted(self.wall.now()))
             elif ev == fwe.EV_DISARMED:
                 if self._no_sample_since_link_back():
                     if self._held_disarm_s is None:  # told once the first sample says why
