@@ -130,6 +130,39 @@ def test_the_loop_takes_the_gil_back_quickly_while_it_runs_and_restores_the_inte
     assert sys.getswitchinterval() == before
 
 
+@pytest.mark.parametrize("vehicle_clock", [False, True])
+def test_a_run_for_n_ticks_ends_when_every_tick_fails_before_it_counts(vehicle_clock: bool):
+    """run(max_ticks=k) stops after the ticks it ran, whether or not the host counted them
+    (a tick that raises before its count used to keep the run going for ever)."""
+    from types import SimpleNamespace
+
+    from tests.unit.loop_host import FakeHost
+    from vfo_rt.service.loop import Loop
+
+    class Failing(FakeHost):
+        def read_links(self, wall_s, ready=None):  # a new sample every read (vehicle clock)
+            self.fw.odom_seq += 1
+            self.fw.odom = SimpleNamespace(t_s=wall_s, wall_s=wall_s)
+            return True
+
+        def step(self, loop_s, wall_s, loop_jobs=True, read=False, waited=False):
+            raise RuntimeError("fails before it counts")
+
+    import threading
+
+    host = Failing()
+    stop = threading.Event()  # ends a run that would not end by itself, so the test fails
+    run = threading.Thread(target=Loop(host, phase_lock=False).run,
+                           args=(vehicle_clock, stop, host.counters.ticks + 3))
+    run.start()
+    run.join(10.0)
+    ended = not run.is_alive()
+    stop.set()
+    run.join()
+    assert ended, "the run went on past its ticks"
+    assert host.counters.exceptions == 3 and host.counters.ticks == 0
+
+
 def test_a_second_run_keeps_the_grid_the_phase_lock_and_the_spin_margin():
     """run() again (as a caller running in slices does) goes on where the last one stopped:
     the grid the phase lock moved onto the firmware's samples, and what it and the spin

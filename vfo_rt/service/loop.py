@@ -183,9 +183,12 @@ class Loop:
                 with sched_slice.short_slice() if self.use_short_slice else nullcontext():
                     self.run_wall(stop, max_ticks)
 
-    def _stopped(self, stop: Any, max_ticks: int | None) -> bool:
+    def _stopped(self, stop: Any, max_ticks: int | None, left: int | None = None) -> bool:
+        """stop set, or the host's tick count at max_ticks; `left`: ticks this run may still
+        run, so a host whose tick fails before it counts cannot keep the run going forever."""
         return (stop is not None and stop.is_set()) or (
-            max_ticks is not None and self.host.counters.ticks >= max_ticks)
+            max_ticks is not None and self.host.counters.ticks >= max_ticks) or (
+            left is not None and left <= 0)
 
     def run_wall(self, stop: Any = None, max_ticks: int | None = None) -> None:
         svc = self.host
@@ -206,7 +209,8 @@ class Loop:
         self.stats.deadlines = dl
         waitable = hasattr(wall, "wait_readable")
         check_in = PHASE_CHECK_TICKS
-        while not self._stopped(stop, max_ticks):
+        left = None if max_ticks is None else max_ticks - svc.counters.ticks
+        while not self._stopped(stop, max_ticks, left):
             target = dl.next()
             until = target - wake.margin_s  # sleep until here, spin the rest
             # The firmware's samples wake the loop only where their arrival time is known no
@@ -233,6 +237,8 @@ class Loop:
             wall.sleep_until(target)
             start = wall.now()
             seq = svc.fw.odom_seq
+            if left is not None:
+                left -= 1
             try:
                 svc.tick(start, start, waited)
             except Exception:
@@ -255,7 +261,8 @@ class Loop:
         last_seq = svc.fw.odom_seq
         last_wall_jobs = 0.0
         waitable = hasattr(wall, "wait_readable")
-        while not self._stopped(stop, max_ticks):
+        left = None if max_ticks is None else max_ticks - svc.counters.ticks
+        while not self._stopped(stop, max_ticks, left):
             fds = svc.fds()
             ready = None
             if fds and waitable:
@@ -267,6 +274,8 @@ class Loop:
                 svc.read_links(now, ready or None)  # none ready (a timeout): read every link
                 if svc.fw.odom_seq != last_seq:
                     last_seq = svc.fw.odom_seq
+                    if left is not None:
+                        left -= 1
                     t0 = time.perf_counter()
                     svc.step(svc.fw.odom.t_s, now)
                     self.stats.record(0.0, time.perf_counter() - t0)
