@@ -255,9 +255,9 @@ def upload(
 ) -> list[str]:
     """Write `items` (row 0 = home, renumbered in the given order) to the vehicle's mission.
     Returns what the vehicle said meanwhile (STATUSTEXT; vfo-rt says the planned mission's size
-    and predicted time right after its ACK: `said_wait_s` waits that long for it). A refusal
-    raises MissionTransferError with the vehicle's reason in it. `mission_type`: another plan
-    (MAV_MISSION_TYPE_FENCE: the fence items, no home row)."""
+    and predicted time once its prediction is in, after the ACK: `said_wait_s` waits up to that
+    long for it). A refusal raises MissionTransferError with the vehicle's reason in it.
+    `mission_type`: another plan (MAV_MISSION_TYPE_FENCE: the fence items, no home row)."""
     link = _Link(conn, target_system, target_component, timeout_s, retries, mission_type)
     rows = [
         it
