@@ -78,3 +78,16 @@ def test_repeated_loop_runs_take_medians_and_sum_overruns():
                                                                                [(3.0, 0.01)])])
     assert m.err_p99_s == 0.2 and m.err_p999_s == 2.0 and m.overruns == 3
     assert len(m.late) == 3 and abs(m.steal_s - 0.03) < 1e-12
+
+
+def test_plan_beside_loop_flies_the_loop_with_predictions_beside_it() -> None:
+    """tools.plan_beside_loop's run, one second: the loop ticks on its grid while a thread
+    predicts, and the switch interval it set is the interpreter's again after."""
+    from tools.plan_beside_loop import run
+    from vfo_rt.service.loop import GIL_SWITCH_S
+
+    before = sys.getswitchinterval()
+    line = run(GIL_SWITCH_S, 1.0, 50.0)
+    assert line.startswith(f"GIL switch {GIL_SWITCH_S * 1e3:g} ms: ")
+    assert " of 50 ticks; " in line and " predictions of " in line
+    assert sys.getswitchinterval() == before
