@@ -266,3 +266,56 @@ def test_a_plan_predicted_afterwards_is_the_plan_predicted_at_once(pose, current
     assert done.route is later.route  # the same route object: the installed mission's
     assert done.prediction == now.prediction and done.segment == now.segment
     assert predict_prepared(done) is done  # already predicted: nothing to do
+
+
+def _polylines_and_paths(seed: int):
+    """Polylines of 129-600 segments (a random walk, a zigzag crossing itself in 10 m, pairs
+    of repeated vertices far from the origin) and paths along them, some points on vertices."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    for kind in range(3):
+        n = int(rng.integers(129, 600))
+        if kind == 0:
+            vx, vy = np.cumsum(rng.normal(0, 1, n + 1)), np.cumsum(rng.normal(0, 1, n + 1))
+        elif kind == 1:
+            vx, vy = rng.uniform(-5, 5, n + 1), rng.uniform(-5, 5, n + 1)
+        else:
+            vx = np.repeat(rng.uniform(-1e4, 1e4, n // 2 + 1), 2)[:n + 1]
+            vy = np.repeat(rng.uniform(-1e4, 1e4, n // 2 + 1), 2)[:n + 1]
+        p = int(rng.integers(600, 3000))
+        t = np.sort(rng.uniform(0, n, p))
+        k = np.minimum(t.astype(int), n - 1)
+        x = vx[k] + (t - k) * (vx[k + 1] - vx[k]) + rng.normal(0, 0.3, p)
+        y = vy[k] + (t - k) * (vy[k + 1] - vy[k]) + rng.normal(0, 0.3, p)
+        x[::97], y[::97] = vx[k[::97]], vy[k[::97]]
+        yield x, y, vx, vy
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_long_polylines_give_the_same_distances_as_every_segment_over_every_point(seed):
+    """Above BLOCKED_FROM_SEGMENTS the path is measured in blocks against the segments near
+    them only: the same floats, bit for bit, as every segment over every point."""
+    import numpy as np
+
+    from vfo_rt.core import prediction as pr
+
+    for x, y, vx, vy in _polylines_and_paths(seed):
+        assert len(vx) - 1 > pr.BLOCKED_FROM_SEGMENTS and x.size > pr.BLOCK_POINTS
+        every = np.sqrt(pr._each_segment_sq(x, y, [float(v) for v in vx],
+                                            [float(v) for v in vy]))
+        assert np.array_equal(pr.point_distances(x, y, vx, vy), every)
+        assert np.array_equal(np.sqrt(pr._blocked_sq(x, y, vx, vy)), every)
+
+
+def test_a_path_with_nan_is_measured_every_segment_over_every_point():
+    import numpy as np
+
+    from vfo_rt.core import prediction as pr
+
+    x, y, vx, vy = next(_polylines_and_paths(7))
+    x[5] = np.nan
+    d = pr.point_distances(x, y, vx, vy)
+    assert np.isnan(d[5]) and np.isfinite(np.delete(d, 5)).all()
+    every = np.sqrt(pr._each_segment_sq(x, y, [float(v) for v in vx], [float(v) for v in vy]))
+    assert np.array_equal(d, every, equal_nan=True)

@@ -96,6 +96,67 @@ def polyline_deviation(
     return float(d[k]), k
 
 
+# Long polylines: the path in blocks of points, each checked against the segments that can
+# be nearest to some point of it (see _blocked_sq); below this many segments, every segment
+# over the whole path costs less.
+BLOCKED_FROM_SEGMENTS = 128
+BLOCK_POINTS = 512
+FIRST_SEGMENTS = 8  # measured first, to bound the block's distances
+CHUNK_SEGMENTS = 512
+
+
+def _blocked_sq(x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
+    """Squared distance of every point to the polyline, the same floats as _each_segment_sq
+    (each point-segment pair goes through the same operations, and a minimum is exact), in
+    O(points x nearby segments). Finite coordinates only.
+
+    A segment lies inside its bounding box and a block's points inside theirs, so the gap
+    between the two boxes bounds that segment's distance to any point of the block from below.
+    The block is first measured against the few segments with the smallest gaps; a segment
+    whose gap exceeds the block's largest distance so far cannot lower any of its points'."""
+    x0, y0 = vx[:-1], vy[:-1]
+    dx, dy = vx[1:] - x0, vy[1:] - y0
+    ll = dx * dx + dy * dy
+    sx0, sx1 = np.minimum(x0, vx[1:]), np.maximum(x0, vx[1:])
+    sy0, sy1 = np.minimum(y0, vy[1:]), np.maximum(y0, vy[1:])
+    scale = max(float(np.abs(x).max()), float(np.abs(y).max()), float(np.abs(vx).max()),
+                float(np.abs(vy).max()), 1.0)
+    tol = 1e-9 * scale * scale  # far above the few ulps a squared distance can be off by
+    out = np.empty(x.shape)
+    for a in range(0, x.size, BLOCK_POINTS):
+        bx, by = x[a:a + BLOCK_POINTS], y[a:a + BLOCK_POINTS]
+        gx = np.maximum(np.maximum(sx0 - bx.max(), bx.min() - sx1), 0.0)
+        gy = np.maximum(np.maximum(sy0 - by.max(), by.min() - sy1), 0.0)
+        gap = gx * gx + gy * gy  # a lower bound of each segment's squared distance
+        near = np.argpartition(gap, FIRST_SEGMENTS - 1)[:FIRST_SEGMENTS]
+        best = _pair_sq(bx, by, x0[near], y0[near], dx[near], dy[near], ll[near])
+        cand = np.flatnonzero(gap <= best.max() + tol)  # tol: what rounding could take off
+        for c in range(0, cand.size, CHUNK_SEGMENTS):  # bounded temporaries
+            k = cand[c:c + CHUNK_SEGMENTS]
+            np.minimum(best, _pair_sq(bx, by, x0[k], y0[k], dx[k], dy[k], ll[k]), out=best)
+        out[a:a + BLOCK_POINTS] = best
+    return out
+
+
+def _pair_sq(bx: np.ndarray, by: np.ndarray, x0: np.ndarray, y0: np.ndarray, dx: np.ndarray,
+             dy: np.ndarray, ll: np.ndarray) -> np.ndarray:
+    """min over the given segments of the squared point-segment distance, per point, by the
+    operations of point_distances' loop (a zero-length segment: the distance to its point)."""
+    ex = bx[:, None] - x0
+    ey = by[:, None] - y0
+    t = ex * dx
+    t += ey * dy
+    proj = ll > 0.0
+    np.divide(t, ll, out=t, where=proj)
+    np.clip(t, 0.0, 1.0, out=t)
+    t[:, ~proj] = 0.0
+    ex -= t * dx
+    ey -= t * dy
+    ex *= ex
+    ex += ey * ey
+    return np.asarray(ex.min(axis=1))
+
+
 def point_distances(
     xs_m: Sequence[float] | np.ndarray,
     ys_m: Sequence[float] | np.ndarray,
@@ -111,6 +172,16 @@ def point_distances(
         raise ValueError("the polyline has no vertex")
     if len(vx) == 1:  # a single point: a segment of length 0
         vx, vy = vx * 2, vy * 2
+    if (len(vx) - 1 > BLOCKED_FROM_SEGMENTS and x.size > BLOCK_POINTS
+            and np.isfinite(x).all() and np.isfinite(y).all()
+            and all(map(math.isfinite, vx)) and all(map(math.isfinite, vy))):
+        return np.asarray(np.sqrt(_blocked_sq(x, y, np.array(vx), np.array(vy))))
+    return np.asarray(np.sqrt(_each_segment_sq(x, y, vx, vy)))
+
+
+def _each_segment_sq(x: np.ndarray, y: np.ndarray, vx: list[float], vy: list[float]
+                     ) -> np.ndarray:
+    """Squared distance of every point to the polyline, every segment over every point."""
     # One segment at a time over the whole path, in place: a points x segments array is
     # several times slower (its temporaries leave the cache).
     best = np.full(x.shape, np.inf)
@@ -131,7 +202,7 @@ def point_distances(
         np.multiply(ex, ex, out=ex)
         ex += ey * ey
         np.minimum(best, ex, out=best)
-    return np.asarray(np.sqrt(best))
+    return best
 
 
 def plan_polyline(plan: Plan, start_xy: tuple[float, float], segment: int = 1
