@@ -106,6 +106,22 @@ def test_mavproxy_flies_a_mission(tmp_path):
                 continue
         else:
             raise AssertionError("WP_SPEED never read back as 0.5")
+        # `fence disable` / `enable` (MAV_CMD_DO_FENCE_ENABLE): the service's FENCE_ENABLE,
+        # told back to MAVProxy's parameter cache; no fence stored, so enabling fails
+        con.send("fence disable")
+        con.expect("DO_FENCE_ENABLE: ACCEPTED", 10)
+        for _ in range(10):
+            con.send("param show FENCE_ENABLE")
+            try:
+                con.expect("FENCE_ENABLE     0", 1)
+                break
+            except AssertionError:
+                continue
+        else:
+            raise AssertionError("FENCE_ENABLE never read back as 0")
+        con.send("fence enable")
+        con.expect("DO_FENCE_ENABLE: FAILED", 10)
+        con.expect("Fence enable: no fence stored", 10)
         con.send("arm throttle")
         con.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10)
         con.send("mode AUTO")  # MAVProxy sends only the mode change to start

@@ -192,3 +192,40 @@ def test_a_global_fence_moves_with_the_firmware_origin(rig: Rig):
     rig.tick()
     assert rig.svc.fence.zones[0].xs_m[0] == pytest.approx(-14.5, abs=0.01)
     assert rig.svc.fence_origin == rig.svc.fw.origin_latlon
+
+
+def fence_enable(r: Rig, *params: float) -> int:
+    return r.command(mav.MAV_CMD_DO_FENCE_ENABLE, *params).result
+
+
+def test_do_fence_enable_sets_fence_enable_as_a_station_would(rig: Rig):
+    """MAV_CMD_DO_FENCE_ENABLE (MAVProxy's `fence enable`/`disable`, a QGC action) answers as
+    ArduPilot does: 0 off, 1 on (FAILED while no fence is stored), 2 the floor off (a rover
+    has none). The stations are told FENCE_ENABLE's new value; turning it on checks the path."""
+    assert fence_enable(rig, 1) == mav.MAV_RESULT_FAILED  # nothing to enable
+    assert "Fence enable: no fence stored" in said(rig)
+    assert rig.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    assert fence_enable(rig, 0) == ACC
+    assert rig.svc.params.get("FENCE_ENABLE") == 0 and not rig.svc.fence_enabled
+    assert upload_fence(rig, polygon(TIGHT)).type == mav.MAV_MISSION_ACCEPTED  # not checked
+    mark = len(rig.got)
+    assert fence_enable(rig, 1) == ACC
+    assert rig.svc.fence_enabled
+    told = [m for m in rig.msgs("PARAM_VALUE", mark) if m.param_id == "FENCE_ENABLE"]
+    assert [(m.param_value, m.param_count) for m in told] == [(1.0, rig.svc.param_merge.count)]
+    assert any(t.startswith("Fence on, but the mission's predicted path leaves")
+               for t in said(rig, mark))
+    assert fence_enable(rig, 2) == ACC and rig.svc.fence_enabled  # no floor: nothing changes
+
+
+@pytest.mark.parametrize("params, result", [
+    ((1, mav.FENCE_TYPE_POLYGON | mav.FENCE_TYPE_CIRCLE | mav.FENCE_TYPE_ALT_MAX), ACC),
+    ((0, mav.FENCE_TYPE_ALT_MAX), ACC),  # altitude fences only: none here, nothing changes
+    ((0, mav.FENCE_TYPE_POLYGON), DEN),  # polygons and circles go together
+    ((3,), DEN),
+    ((math.nan,), DEN),
+])
+def test_do_fence_enable_params(rig: Rig, params, result):
+    assert upload_fence(rig, polygon(LOOSE)).type == mav.MAV_MISSION_ACCEPTED
+    assert fence_enable(rig, *params) == result
+    assert rig.svc.fence_enabled  # none of these turned it off

@@ -36,6 +36,12 @@ class VehicleControl(Protocol):
     def set_mission_current(self, seq: int) -> Result: ...
     def request_message(self, msg_id: int, dest: Peer) -> tuple[int, list[Outgoing]]: ...
     def set_message_interval(self, msg_id: int, interval_us: float) -> Result: ...
+    def fence_enable(self, enable: bool) -> Result: ...
+
+
+# MAV_CMD_DO_FENCE_ENABLE param2: the fence types asked for (0: all). A rover's fence is its
+# polygons and circles, enabled together (FENCE_ENABLE); it has no altitude fences.
+_ZONE_TYPES = mav.FENCE_TYPE_POLYGON | mav.FENCE_TYPE_CIRCLE
 
 
 class CommandServer:
@@ -53,6 +59,7 @@ class CommandServer:
             c.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
             c.MAV_CMD_GET_HOME_POSITION: self._home,  # deprecated; MAVProxy still asks so
+            c.MAV_CMD_DO_FENCE_ENABLE: self._fence_enable,
         }
         self.refused = 0
         self.pending: dict[int, Peer] = {}  # command -> the station waiting for its final ACK
@@ -141,6 +148,25 @@ class CommandServer:
 
     def _set_interval(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
         r, why = self.control.set_message_interval(_int(msg.param1), float(msg.param2))
+        return r, why, []
+
+    def _fence_enable(self, msg: Any, peer: Peer) -> tuple[int, str, list[Outgoing]]:
+        """0 off, 1 on, 2 the floor off (a rover has none: accepted, nothing changes), as
+        ArduPilot answers them; param2 names fence types (0: all), which go together here."""
+        action = _int(msg.param1)
+        if action == 2:
+            return mav.MAV_RESULT_ACCEPTED, "", []
+        if action not in (0, 1):
+            return mav.MAV_RESULT_DENIED, f"fence enable: param1 must be 0, 1 or 2, got " \
+                f"{msg.param1:g}", []
+        types = _int(msg.param2)
+        if types < 0 or types > 0xFF:
+            raise ValueError(types)
+        if types and not types & _ZONE_TYPES:
+            return mav.MAV_RESULT_ACCEPTED, "", []  # altitude fences only: none on a rover
+        if types and types & _ZONE_TYPES != _ZONE_TYPES:
+            return mav.MAV_RESULT_DENIED, "fence enable: polygons and circles go together", []
+        r, why = self.control.fence_enable(action == 1)
         return r, why, []
 
     def _set_mode_msg(self, msg: Any) -> list[Outgoing]:

@@ -210,6 +210,11 @@ class ParamMerge:
             self._queue_list(peer)
         self._waiting_lists.clear()
 
+    def announce(self, name: str) -> Outgoing:
+        """PARAM_VALUE of a VFO parameter the service changed itself (a command did), for
+        every station, in the merged table's count and index."""
+        return Outgoing(self._value_msg(name), None)
+
     # ---- station side ----------------------------------------------------------------
     def handle_station(self, msg: Any, now_s: float) -> Routed:
         t = msg.get_type()

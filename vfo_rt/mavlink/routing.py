@@ -121,6 +121,7 @@ COMMAND_RULES: dict[int, tuple[str, str]] = {
     mav.MAV_CMD_DO_CHANGE_SPEED: (OWNED, "WP_SPEED is the VFO's"),
     mav.MAV_CMD_DO_SET_HOME: (OWNED, "the mission frame"),
     mav.MAV_CMD_GET_HOME_POSITION: (OWNED, "the mission frame"),
+    mav.MAV_CMD_DO_FENCE_ENABLE: (OWNED, "the fence is the service's (FENCE_ENABLE)"),
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (OWNED, "the service's capabilities"),
     mav.MAV_CMD_SET_MESSAGE_INTERVAL: (OWNED, "by the message in param1: those the service "
                                               "emits it answers, the autopilot's are forwarded"),

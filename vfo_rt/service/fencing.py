@@ -28,6 +28,7 @@ from vfo_rt.core.vfo import ControllerConfig
 from vfo_rt.mavlink.firmware_side import FirmwareSide
 from vfo_rt.mavlink.mission_plan import Prepared
 from vfo_rt.mavlink.mission_server import MissionRejected, MissionServer
+from vfo_rt.mavlink.param_merge import ParamMerge
 from vfo_rt.mavlink.params import ParamStore
 from vfo_rt.mavlink.types import Outgoing, statustext
 from vfo_rt.mission.fence import MAX_ITEMS, Fence, FenceError, build_fence
@@ -59,6 +60,7 @@ class Fencing:
     rate_hz: float
     saved_origin: tuple[float, float] | None
     _outbox: list[Outgoing]
+    param_merge: ParamMerge
     # Pilot's methods
     _controller_config: Callable[[], ControllerConfig]
     _stop: Callable[[Event, str], None]
@@ -98,6 +100,19 @@ class Fencing:
             return None
         xs, ys = predicted_path_xy(prep)
         return fence.path_breach(xs, ys)
+
+    # ---- MAV_CMD_DO_FENCE_ENABLE (VehicleControl) -------------------------------------------
+    def fence_enable(self, enable: bool) -> tuple[int, str]:
+        """FENCE_ENABLE set as a station's PARAM_SET would set it (the stations are told the
+        new value, turning it on checks the mission's path); turning on a fence that is not
+        there fails, as on ArduPilot."""
+        if enable and self.fence.empty:
+            return mav.MAV_RESULT_FAILED, "Fence enable: no fence stored"
+        ok, why = self.params.set("FENCE_ENABLE", 1 if enable else 0)
+        if not ok:
+            return mav.MAV_RESULT_DENIED, f"Fence enable: {why}"
+        self._outbox.append(self.param_merge.announce("FENCE_ENABLE"))
+        return mav.MAV_RESULT_ACCEPTED, ""
 
     # ---- the checks -----------------------------------------------------------------------
     def _fence_check(self, prep: Prepared) -> None:
