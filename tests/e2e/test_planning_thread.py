@@ -125,3 +125,19 @@ def test_a_re_plan_under_way_says_so_at_once_and_its_figures_when_predicted():
     assert texts[1].startswith("max ") and " m off at WP" in texts[1], texts
     assert r.svc._prepared.prediction is not None and r.svc.driving
     r.svc.close()
+
+
+def test_a_mission_restored_at_start_is_predicted_beside_the_loop_and_not_reported(tmp_path):
+    """The restored plan gets its prediction (a fence uploaded later checks it without
+    predicting in the loop), and nothing is said of it: no station asked for anything."""
+    r = Rig(state_dir=tmp_path)
+    r.tick(5)
+    assert r.upload(sim_a()).type == mav.MAV_MISSION_ACCEPTED
+    r.svc.close()
+    r2 = Rig(state_dir=tmp_path, planning="thread")
+    assert r2.svc.route.plan.n == 5 and r2.svc._prepared.prediction is None
+    assert _tick_until(r2, lambda: r2.svc._prepared.prediction is not None)
+    assert r2.svc._prepared.route is r2.svc.route
+    r2.tick(5)
+    assert not [t for t in r2.texts() if t.startswith(("Mission:", "max "))]
+    r2.svc.close()

@@ -51,6 +51,7 @@ class _Report:
 
     prep: Prepared  # the plan as installed, not yet predicted
     skip: int  # texts not to say (a re-plan says its own first line)
+    say: bool = True  # False: only kept (a mission restored at start is not reported)
     fut: Future[Prepared] | None = None  # the prediction, once asked for
 
 
@@ -141,16 +142,18 @@ class MissionPlanning:
             return prediction_texts(prep)
         return [f"Mission: {route.n_waypoints} WP"]
 
-    def _say_report(self, route: Route, skip: int = 0) -> None:
+    def _say_report(self, route: Route, skip: int = 0, say: bool = True) -> None:
         """The upload report for the mission just made active (`route`), less its first
         `skip` texts: at once when its plan was predicted, else once the prediction done
-        beside the loop is in (poll_report)."""
+        beside the loop is in (poll_report). say=False: the prediction is made and kept (for
+        the fence checks to come), nothing said."""
         prep = self._prepared
         if route.plan is None or prep is None or prep.route is not route \
                 or prep.prediction is not None:
-            self._say(self._prediction_texts(route)[skip:])
+            if say:
+                self._say(self._prediction_texts(route)[skip:])
             return
-        self._report = _Report(prep, skip)
+        self._report = _Report(prep, skip, say)
         if self._planning_mode == "inline":  # asked for and said at once, as before
             self.poll_report()
             self.poll_report()
@@ -179,7 +182,8 @@ class MissionPlanning:
             return
         if self._prepared is rep.prep:
             self._prepared = prep
-        self._say(prediction_texts(prep)[rep.skip:])
+        if rep.say:
+            self._say(prediction_texts(prep)[rep.skip:])
 
     def _say(self, texts: list[str]) -> None:
         for text in texts:

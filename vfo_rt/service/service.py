@@ -166,6 +166,7 @@ class Service(Pilot):
         if route.plan is not None:
             self._install_route(route, route.segment_of_seq(max(self.missions.current_seq, 1)) or 1)
             log.info("restored mission: %d way-points (mode HOLD, disarmed)", route.n_waypoints)
+            self._say_report(route, say=False)  # predicted beside the loop, for later checks
 
     def _restore_fence_file(self) -> None:
         restored = self.persist.load_fence()
