@@ -55,6 +55,18 @@ class Console:
             self.seen.append(line)
         raise AssertionError(f"MAVProxy never printed {text!r}; last lines: {self.seen[-25:]}")
 
+    def param_reads(self, name: str, shown: str, tries: int = 10) -> None:
+        """`param show NAME` until it prints `shown` (its cache updates when our PARAM_VALUE
+        arrives)."""
+        for _ in range(tries):
+            self.send(f"param show {name}")
+            try:
+                self.expect(shown, 1)
+                return
+            except AssertionError:
+                continue
+        raise AssertionError(f"{name} never read back as {shown!r}")
+
 
 def global_mission(path) -> None:
     """SimA in a global frame about the simulator's home (MAVProxy mis-scales local x/y)."""
@@ -97,28 +109,12 @@ def test_mavproxy_flies_a_mission(tmp_path):
         con.expect("WP_SPEED         0.4", 10)
         con.send("param set WP_SPEED 0.5")
         con.expect("Re-planned after WP_SPEED change", 10)
-        for _ in range(10):  # its cache updates when our PARAM_VALUE arrives
-            con.send("param show WP_SPEED")
-            try:
-                con.expect("WP_SPEED         0.5", 1)
-                break
-            except AssertionError:
-                continue
-        else:
-            raise AssertionError("WP_SPEED never read back as 0.5")
+        con.param_reads("WP_SPEED", "WP_SPEED         0.5")
         # `fence disable` / `enable` (MAV_CMD_DO_FENCE_ENABLE): the service's FENCE_ENABLE,
         # told back to MAVProxy's parameter cache; no fence stored, so enabling fails
         con.send("fence disable")
         con.expect("DO_FENCE_ENABLE: ACCEPTED", 10)
-        for _ in range(10):
-            con.send("param show FENCE_ENABLE")
-            try:
-                con.expect("FENCE_ENABLE     0", 1)
-                break
-            except AssertionError:
-                continue
-        else:
-            raise AssertionError("FENCE_ENABLE never read back as 0")
+        con.param_reads("FENCE_ENABLE", "FENCE_ENABLE     0")
         con.send("fence enable")
         con.expect("DO_FENCE_ENABLE: FAILED", 10)
         con.expect("Fence enable: no fence stored", 10)

@@ -163,7 +163,7 @@ class ParamMerge:
             if self._refetch and old is not None and old.value != msg.param_value \
                     and not self.is_vfo(name) and name in self._index:
                 told = [Outgoing(self._value_msg(name), None)]  # changed across the reboot
-            if len(self._seen if self._refetch else self._fw_names) >= count:  # every index
+            if len(self._heard()) >= count:  # every index
                 self._ready()
             return told
         if self.is_vfo(name) or name not in self._index:
@@ -307,9 +307,13 @@ class ParamMerge:
         return [mav.MAVLink_param_request_read_message(self.fw_sysid, self.fw_compid, b"", i)
                 for i in batch]
 
+    def _heard(self) -> set[int] | dict[int, str]:
+        """The firmware's indices heard in this fetch (a refetch: since it began)."""
+        return self._seen if self._refetch else self._fw_names
+
     def _missing(self, count: int) -> list[int]:
         """The firmware's indices not heard yet in this fetch."""
-        heard = self._seen if self._refetch else self._fw_names
+        heard = self._heard()
         return [i for i in range(count) if i not in heard]
 
     def _queue_list(self, peer: Peer) -> None:
