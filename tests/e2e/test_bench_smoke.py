@@ -4,9 +4,12 @@ timings; the figures themselves come from `python -m tools.bench`)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from tools.bench import main, table
 from tools.bench_common import Row, at_most
@@ -91,3 +94,27 @@ def test_plan_beside_loop_flies_the_loop_with_predictions_beside_it() -> None:
     assert line.startswith(f"GIL switch {GIL_SWITCH_S * 1e3:g} ms: ")
     assert " of 50 ticks; " in line and " predictions of " in line
     assert sys.getswitchinterval() == before
+
+
+def test_ab_runs_each_side_from_its_own_code() -> None:
+    # tools.bench_ab: HEAD exported by git archive against this checkout, one pair of 1 s
+    # runs of the real loop rig (Service + vfo-sim), both pure Python so nothing is built.
+    if shutil.which("git") is None or subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet", "HEAD"],
+            capture_output=True, check=False).returncode != 0:
+        pytest.skip("not a git checkout: tools.bench_ab exports commits with git archive")
+    res = subprocess.run([sys.executable, "-m", "tools.bench_ab", "HEAD", "--pairs", "1",
+                          "--seconds", "1", "--pure", "--target", "1000", "--json"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=180, check=False)
+    assert res.returncode == 0, res.stderr
+    d = json.loads(res.stdout)
+    before, after = d["before"]["runs"], d["after"]["runs"]
+    assert len(before) == len(after) == 1
+    assert Path(after[0]["code"]) == ROOT
+    assert Path(before[0]["code"]) != ROOT and "vfo-bench-ab-" in before[0]["code"]
+    for run in before + after:
+        assert run["controller"] == "python"
+        assert run["ticks"] == 100
+        assert 0.0 < run["cpu_share"] < 2.0  # both CPUs at most
+    assert d["ratio"] == pytest.approx(after[0]["cpu_share"] / before[0]["cpu_share"])
+    assert d["verdict"] == "PASS" and d["controller"] == "python"
