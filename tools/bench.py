@@ -14,6 +14,8 @@ PASS/MISS; the figures that miss are listed at the end. Benchmarks (for --only):
   lockstep    SimA through the real vfo-sim and vfo-rt processes over MAVLink in lockstep
   mission     mission upload over UDP into vfo-rt vs. a bare pymavlink responder
   memory      resident size of the vfo-rt process, idle and with a 10^4-item mission
+  ab          the 100 Hz loop's CPU share against the code issue 17 measured (a9463f3), in
+              alternating runs of each checkout (tools.bench_ab; needs git and pip)
 
 --quick shortens the real-time runs (3 s per loop rate) and the repetitions; the figures are then
 rougher but every row is still produced. Run from the repository root.
@@ -47,6 +49,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "lockstep": ("bench_lockstep", "bench_lockstep"),
     "mission": ("bench_mission", "bench_mission"),
     "memory": ("bench_mission", "bench_memory"),
+    "ab": ("bench_ab", "bench_ab"),
 }
 NAMES = tuple(BENCHES)
 
