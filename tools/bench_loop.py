@@ -42,6 +42,7 @@ from tools.bench_common import (
 from tools.bench_loop_probes import (
     breakdown,
     hot_path,
+    median_parts,
 )
 from tools.bench_loop_runs import (
     LATE_S,
@@ -210,16 +211,25 @@ def bench_loop(cfg: BenchConfig) -> Result:
                     f"{iso.cpu_share * 100:.2f} %, steal {iso.steal_s * 1e3:.0f} ms")
         for k, v in hot_path().items():
             res.rows.append(Row(f"hot path per tick: {k}", v, "us CPU"))
-        jobs, prof = breakdown(100.0, 2.0 if cfg.quick else 5.0)
+        # Three split runs, their per-part medians (one in --quick): "beyond" is a difference
+        # of cold figures from 250 ticks each, as noisy as any single run on this VM.
+        splits = [breakdown(100.0, 2.0 if cfg.quick else 5.0, profile=i == 0)
+                  for i in range(1 if cfg.quick else 3)]
+        prof = splits[0][1]
+        jobs = median_parts([split for split, _ in splits])
         beyond = "control job beyond the controller step and the setpoint's build/encode/send"
+        if len(splits) > 1:
+            res.notes.append(f"loop 100 Hz {beyond}, per split run: " + ", ".join(
+                f"{split[beyond]:.1f}" for split, _ in splits) + " us (the row: their median)")
         res.rows += [
-            Row("loop 100 Hz CPU per tick (thread_time split run)", jobs["all"], "us"),
+            Row("loop 100 Hz CPU per tick (thread_time split runs)", jobs["all"], "us"),
             Row("loop 100 Hz control job, CPU per tick", jobs["tick: job control"], "us"),
             Row(f"loop 100 Hz {beyond}", jobs[beyond], "us",
                 target=at_most(20.0, "<= 20 us")),
         ]
         parts = ", ".join(f"{k} {v:.1f}" for k, v in jobs.items() if v >= 0.05)
-        res.notes.append(f"loop 100 Hz CPU per tick, us (thread_time around each part): {parts}")
+        res.notes.append(f"loop 100 Hz CPU per tick, us (thread_time around each part, median of"
+                         f" {len(splits)} split runs): {parts}")
         res.notes.append(f"loop 100 Hz per tick, CPU (cProfile, inflated ~3x): {prof}")
     return res
 

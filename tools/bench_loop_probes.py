@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import socket
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -18,7 +19,8 @@ from tools.bench_loop_runs import (
 )
 
 
-def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
+def breakdown(rate_hz: float, seconds: float, profile: bool = True
+              ) -> tuple[dict[str, float], str]:
     """Where the loop's CPU goes, per tick: (CPU us per tick of the tick's parts, the reads
     between ticks, the clock's waiting and spinning and the rest, measured by wrapping them
     with thread_time(); cProfile's split by category from a second run, as text).
@@ -27,7 +29,8 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
     controller step, the setpoint's build, its encode + send) are wrapped too; on the odd ones
     nothing inside the job is, so its own figure carries no probe. "Beyond" is the odd ticks'
     job less the even ticks' inner parts, each of those less one empty probe window (two
-    thread_time calls back to back, timed on the same ticks, as cold as the parts)."""
+    thread_time calls back to back, timed on the same ticks, as cold as the parts).
+    profile=False: no cProfile run (the text is empty)."""
     import cProfile
     import pstats
 
@@ -149,15 +152,24 @@ def breakdown(rate_hz: float, seconds: float) -> tuple[dict[str, float], str]:
                 svc.ctl = svc.ctl._ctl
             for e in svc.sched.entries:
                 e.fn = e.task.job
-            prof = cProfile.Profile(time.process_time)
-            prof.enable()
-            svc.run(None, max_ticks=svc.counters.ticks + n)
-            prof.disable()
-            text = describe(pstats.Stats(prof), per=n, unit="us/tick")
+            text = ""
+            if profile:
+                prof = cProfile.Profile(time.process_time)
+                prof.enable()
+                svc.run(None, max_ticks=svc.counters.ticks + n)
+                prof.disable()
+                text = describe(pstats.Stats(prof), per=n, unit="us/tick")
         finally:
             svc.close()
             sink.close()
     return out, text
+
+
+def median_parts(splits: list[dict[str, float]]) -> dict[str, float]:
+    """Per-part medians of several breakdown() runs; a part missing from a run (a job that
+    never ran there) counts 0 in it."""
+    keys = dict.fromkeys(k for split in splits for k in split)
+    return {k: statistics.median(split.get(k, 0.0) for split in splits) for k in keys}
 
 
 class _TimedController:
