@@ -1,6 +1,8 @@
-"""Pilot.job_control (driving's states read as attributes, the settle check only when DONE)
-against the version before it, kept here verbatim as the reference, in every combination of
-the states it reads; both run on the same fakes and must do the same things in the same order.
+"""Pilot.job_control (driving's states read as attributes, the settle check only when DONE,
+STEPPED handed to the driving table only in the phases with a row for it) against the version
+before it, kept here verbatim as the reference, in every combination of the states it reads;
+both run on the same fakes and must do the same things in the same order (a handle() that
+changes no state and returns no action is not a thing done).
 """
 
 from __future__ import annotations
@@ -14,7 +16,17 @@ from typing import Any
 import pytest
 
 from vfo_rt.mavlink.types import statustext
-from vfo_rt.service.driving import Driving, Engagement, Event, Odometry, Phase
+from vfo_rt.service.driving import (
+    STEPPED_ROW_PHASES,
+    Driving,
+    Engagement,
+    Event,
+    Geofence,
+    Odometry,
+    Phase,
+    Refused,
+    Stop,
+)
 from vfo_rt.service.pilot import SEV_INFO, Pilot
 
 
@@ -66,8 +78,16 @@ class FakePilot:
         self.log: list[Any] = []
         log = self.log
         self.drive = Driving(case["phase"], case["engagement"], case["odometry"])
-        real_handle = self.drive.handle
-        self.drive.handle = lambda e: (log.append(("handle", e)), real_handle(e))[1]  # type: ignore[method-assign]
+        d = self.drive
+        real_handle = d.handle
+
+        def handle(e: Event) -> list[str]:  # logged when it does something (STEPPED mostly not)
+            before = d.states
+            actions = real_handle(e)
+            if actions or d.states != before:
+                log.append(("handle", e, before, d.states, actions))
+            return actions
+        d.handle = handle  # type: ignore[method-assign]
         self.fw = SimpleNamespace(
             odom=None if case["no_odom"] else SimpleNamespace(
                 wall_s=10.0 - case["age_s"], t_s=3.0, theta_rad=0.1, x_m=1.0, y_m=2.0,
@@ -163,3 +183,18 @@ def test_same_calls_and_state_as_the_reference(chunk: int) -> None:
         reference_job_control(ref, 10.0, 10.0)
         Pilot.job_control(new, 10.0, 10.0)  # type: ignore[arg-type]
         assert new.seen() == ref.seen(), case
+
+
+def test_stepped_changes_nothing_outside_the_phases_with_a_row_for_it() -> None:
+    # What lets job_control skip handle(STEPPED) there: in every combination of the regions.
+    assert STEPPED_ROW_PHASES and all(isinstance(s, Phase) for s in STEPPED_ROW_PHASES)
+    for states in itertools.product(Phase, Engagement, Odometry, Stop, Geofence):
+        d = Driving(*states)
+        before = d.states
+        try:
+            actions = d.handle(Event.STEPPED)
+        except Refused:
+            assert states[0] in STEPPED_ROW_PHASES
+            continue
+        if states[0] not in STEPPED_ROW_PHASES:
+            assert actions == [] and d.states == before, states

@@ -242,6 +242,11 @@ _HAS_ROW: dict[Event, frozenset[State]] = {}
 for (_s, _e) in TABLE:
     _HAS_ROW[_e] = _HAS_ROW.get(_e, frozenset()) | {_s}
 del _s, _e
+# The controller's STEPPED comes every control tick and only these phases have a row for it,
+# so the hot path (Pilot.job_control) hands it to handle() in them alone.
+STEPPED_ROW_PHASES: frozenset[State] = _HAS_ROW[Event.STEPPED]
+if not all(isinstance(_s, Phase) for _s in STEPPED_ROW_PHASES):
+    raise TypeError("a STEPPED row outside Phase: Pilot.job_control looks at the phase only")
 
 AUTO_PHASES = frozenset({Phase.AUTO_READY, Phase.AUTO_LIVE, Phase.AUTO_STALE})
 UNDER_WAY = frozenset({Phase.PAUSED, Phase.STALE, Phase.AUTO_LIVE, Phase.AUTO_STALE})

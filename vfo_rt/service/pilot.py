@@ -42,6 +42,7 @@ from vfo_rt.mission.items import MissionItem
 from vfo_rt.mission.route import Route
 from vfo_rt.service.driving import (
     AUTO_PHASES,
+    STEPPED_ROW_PHASES,
     Driving,
     Engagement,
     Event,
@@ -336,7 +337,8 @@ class Pilot(Fencing, MissionPlanning):
                 if self._announce is not None:
                     self._outbox += statustext(SEV_INFO, self._announce)
                     self._announce = None
-                d.handle(Event.STEPPED)
+                if phase in STEPPED_ROW_PHASES:  # elsewhere it changes nothing (driving.py)
+                    d.handle(Event.STEPPED)
                 u1, u2 = ctl.step(odom.t_s, odom.theta_rad, odom.x_m, odom.y_m)
                 st = ctl.status
                 if len(st.passed) != self._reported_passes or st.complete:
