@@ -39,10 +39,10 @@ from pathlib import Path
 from tools.bench import loadavg
 from tools.bench_common import ROOT, BenchConfig, Result, Row, Target
 from tools.bench_loop_runs import host_steal_s
+from vfo_rt.core.native import PURE_ENV
 
 RIG = Path("tools") / "bench_loop_runs.py"  # what a side must have (since a9463f3)
 RUNNER = Path(__file__).resolve().parent / "bench_ab_run.py"
-PURE_ENV = "VFO_RT_PURE_PYTHON"
 
 
 class SideError(Exception):
@@ -76,9 +76,8 @@ def summarize(before: list[float], after: list[float]) -> dict[str, float | list
             "pair_ratio_median": statistics.median(pairs)}
 
 
-def _git(*args: str, stdout: int | None = subprocess.PIPE) -> subprocess.CompletedProcess:
-    return subprocess.run(["git", "-C", str(ROOT), *args], stdout=stdout,
-                          stderr=subprocess.PIPE, check=False)
+def _git(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, check=False)
 
 
 def export_commit(commit: str, dest: Path) -> None:

@@ -18,10 +18,12 @@ import time
 from pathlib import Path
 
 
-def process_cpu_ns() -> int:
-    """CPU time of every thread of this process so far (schedstat: ns, not 10 ms ticks)."""
+def process_cpu_ns(pid: int) -> int:
+    """Time on a CPU of all a process's threads so far, ns (/proc/PID/task/*/schedstat: exact,
+    where /proc/PID/stat counts 10 ms clock ticks). Here, not in tools.bench_common: this file
+    runs inside the checkout being measured, whose tools may predate it."""
     total = 0
-    for path in glob.glob(f"/proc/{os.getpid()}/task/*/schedstat"):
+    for path in glob.glob(f"/proc/{pid}/task/*/schedstat"):
         try:
             with open(path) as f:
                 total += int(f.read().split()[0])
@@ -40,9 +42,9 @@ def main(argv: list[str]) -> int:
     with processes() as procs, tempfile.TemporaryDirectory() as tmp:
         svc, sink = _rig(procs, rate_hz, Path(tmp))
         try:
-            c0, t0, k0 = process_cpu_ns(), time.monotonic(), svc.counters.ticks
+            c0, t0, k0 = process_cpu_ns(os.getpid()), time.monotonic(), svc.counters.ticks
             svc.run(None, max_ticks=k0 + max(1, round(seconds * rate_hz)))
-            c1, t1 = process_cpu_ns(), time.monotonic()
+            c1, t1 = process_cpu_ns(os.getpid()), time.monotonic()
             ticks = svc.counters.ticks - k0
         finally:
             svc.close()

@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from tools.bench_ab_run import process_cpu_ns
 from tools.bench_common import (
     BenchConfig,
     Result,
@@ -42,20 +43,6 @@ def _cpu_s(pid: int) -> tuple[float, float]:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     tck = os.sysconf("SC_CLK_TCK")
     return int(fields[11]) / tck, int(fields[12]) / tck
-
-
-def _run_ns(pid: int) -> int:
-    """Time on a CPU of all a process's threads so far, ns (/proc/PID/task/*/schedstat: exact,
-    where /proc/PID/stat counts 10 ms clock ticks)."""
-    import os
-
-    total = 0
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            total += int(Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()[0])
-        except (OSError, ValueError, IndexError):
-            pass
-    return total
 
 
 def _ctx_switches(pid: int) -> int:
@@ -92,7 +79,7 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
         gcs.upload(sima_items(), progress=None)
         gcs.require(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         cpu0 = {"sim": _cpu_s(sim.pid), "svc": _cpu_s(svc.pid)}
-        run0 = {"sim": _run_ns(sim.pid), "svc": _run_ns(svc.pid)}
+        run0 = {"sim": process_cpu_ns(sim.pid), "svc": process_cpu_ns(svc.pid)}
         ctx0 = {"sim": _ctx_switches(sim.pid), "svc": _ctx_switches(svc.pid)}
         if profile_dir:
             for p in (sim, svc):
@@ -108,7 +95,7 @@ def fly_sima(procs: Harness, profile_dir: Path | None = None, cpu: int | None = 
         cpu = {k: tuple(b - a for a, b in zip(cpu0[k], _cpu_s(p.pid)))
                for k, p in (("sim", sim), ("svc", svc))}
         ctx = {k: _ctx_switches(p.pid) - ctx0[k] for k, p in (("sim", sim), ("svc", svc))}
-        run = {k: (_run_ns(p.pid) - run0[k]) * 1e-9 for k, p in (("sim", sim), ("svc", svc))}
+        run = {k: (process_cpu_ns(p.pid) - run0[k]) * 1e-9 for k, p in (("sim", sim), ("svc", svc))}
         sim_s = float(m.group(1))
     finally:
         gcs.close()
